@@ -4,10 +4,12 @@ Usage: python bench/bench_sync.py [--mb 200] [--repeats 5] [--server daemon|simp
 
 One session with a ~200 MB file is served on loopback, by the real daemon app under uvicorn
 (`--server daemon`: the export router, FileResponse in 256 KiB blocks, the token check) or by
-the tests' stand-in (`--server simple`: http.server with sendfile). The baseline is a plain
-streaming GET of the same file to disk with `http.client` and the same 256 KiB chunks, no
-hashing, no fsync; it runs in the same process, interleaved with the sync runs, and the median
-of `--repeats` runs of each is taken. The sync figure is the whole `polyumi sync` engine into an
+the tests' stand-in (`--server simple`: http.server with sendfile). The server runs in a child
+process, as a gripper is another machine: in this process it would share the GIL with the
+sync's threads. The baseline is a plain streaming GET of the same file to disk with
+`http.client` in 256 KiB reads, no hashing, no fsync; it runs in this process, interleaved with
+the sync runs, and the median of `--repeats` runs of each is taken. CPU figures are this
+(the host's) process only. The sync figure is the whole `polyumi sync` engine into an
 empty folder: list, download to a partial, sha256, fsync, rename, manifest, POST /synced. A
 second baseline with an fsync at the end shows what durability alone costs on this disk.
 `--dir /dev/shm` puts the downloads in memory: what is left is the software (hashing, the
@@ -29,6 +31,7 @@ import json
 import os
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -37,7 +40,6 @@ from pathlib import Path
 from typing import Any
 
 from polyumi.host.sync import ProgressEvent, SyncEngine, SyncOptions
-from polyumi.host.sync.client import CHUNK
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "host"))
 from export_server import ExportServer  # the tests' stand-in gripper and fault proxy
@@ -46,6 +48,7 @@ from fault_proxy import FaultProxy
 TOKEN = "bench-token-" + "x" * 20
 SID = "20250101T120000Z-0bec"
 NAME = "tactile.mjpeg"
+BASELINE_CHUNK = 256 * 1024  # the plain GET's reads: its fastest size here (1 MiB reads made it slower)
 
 
 def make_session(data_dir: Path, size: int) -> tuple[str, int]:
@@ -72,7 +75,28 @@ def make_session(data_dir: Path, size: int) -> tuple[str, int]:
 
 @contextlib.contextmanager
 def serve(kind: str, data_dir: Path) -> Iterator[tuple[str, int]]:
-    """The gripper's export API on 127.0.0.1: (url, port)."""
+    """The gripper's export API on 127.0.0.1 in its own process, as a gripper is its own machine: (url, port).
+
+    In this process the server would share the GIL with the client's threads.
+    """
+    child = subprocess.Popen([sys.executable, __file__, "--serve", kind, "--dir", str(data_dir)],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None
+        line = child.stdout.readline()
+        if not line.startswith("http://"):
+            raise RuntimeError(f"the server did not start: {line!r}")
+        url = line.strip()
+        yield url, int(url.rsplit(":", 1)[1])
+    finally:
+        assert child.stdin is not None
+        child.stdin.close()
+        child.wait(timeout=30)
+
+
+@contextlib.contextmanager
+def serve_here(kind: str, data_dir: Path) -> Iterator[tuple[str, int]]:
+    """The gripper's export API on 127.0.0.1 in this process: (url, port)."""
     if kind == "simple":
         with ExportServer(data_dir, "bench", TOKEN) as server:
             yield server.url, server.port
@@ -99,14 +123,14 @@ def cpu_s() -> float:
 
 
 def plain_download(port: int, dest: Path, fsync: bool) -> float:
-    """The baseline: GET the file, stream it to disk in CHUNK reads; returns seconds."""
+    """The baseline: GET the file, stream it to disk in BASELINE_CHUNK reads; returns seconds."""
     started = time.perf_counter()
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
     conn.request("GET", f"/api/export/sessions/{SID}/files/{NAME}", headers={"Authorization": f"Bearer {TOKEN}"})
     response = conn.getresponse()
     if response.status != 200:
         raise RuntimeError(f"baseline GET answered {response.status}")
-    buffer = memoryview(bytearray(CHUNK))
+    buffer = memoryview(bytearray(BASELINE_CHUNK))
     with open(dest, "wb", buffering=0) as f:
         while n := response.readinto(buffer):
             f.write(buffer[:n])
@@ -153,7 +177,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--server", choices=("daemon", "simple"), default="daemon")
     parser.add_argument("--dir", type=Path, default=None, help="Where the downloads go (default: a temp folder).")
+    parser.add_argument("--serve", choices=("daemon", "simple"), default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.serve:  # the child process of serve(): serve --dir until stdin closes
+        with serve_here(args.serve, args.dir) as (url, _):
+            print(url, flush=True)
+            sys.stdin.read()
+        return
     with tempfile.TemporaryDirectory() as src, tempfile.TemporaryDirectory(dir=args.dir) as tmp:
         root = Path(tmp)
         _, size = make_session(Path(src) / "gripper", int(args.mb * 1e6))
