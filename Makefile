@@ -9,6 +9,7 @@ BIN := $(VENV)/bin
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip==26.3
+	$(BIN)/python -m pip install --quiet torch==2.13.0  # first and explicitly: the CPU wheel, not a CUDA build
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $@
 
