@@ -5,6 +5,9 @@ Usage:
     polyumi daemon run [--sim]
     polyumi gopro scan | pair | status | import
     polyumi sync --from URL --to DATA_DIR
+    polyumi dataset synth --out PATH
+    polyumi train --policy vista|dp --dataset PATH --out RUN_DIR
+    polyumi train-classifier --dataset PATH --out DIR
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from polyumi.firmware.tools.cli import fail
 from polyumi.firmware.tools.sim import FirmwareToolError
 from polyumi.host.ingest.gopro_import import import_cmd
 from polyumi.host.sync.cli import sync_cmd
+from polyumi.learning.classify_cli import train_classifier_cmd
+from polyumi.learning.cli import dataset_app, train_cmd
 
 app = typer.Typer(help="PolyUMI: vision + touch + contact-audio demonstrations, from gripper to robot.",
                   no_args_is_help=True)
@@ -31,6 +36,10 @@ app.add_typer(gopro_app, name="gopro")
 # Host commands live in polyumi.host (the daemon never imports it): registered here, at the root.
 gopro_app.command("import")(import_cmd)
 app.command("sync")(sync_cmd)
+# The learning commands import torch only when they run (the Pi has none).
+app.add_typer(dataset_app, name="dataset")
+app.command("train")(train_cmd)
+app.command("train-classifier")(train_classifier_cmd)
 
 
 def _version(value: bool) -> None:

@@ -1,0 +1,1 @@
+"""The one training loop: config, optimization, EMA, checkpoints, resume, distributed data parallel."""
