@@ -42,21 +42,17 @@ class _Bars:
                                            TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
                                            console=Console(stderr=True))
         self.tasks: dict[str, TaskID] = {}
-        self._saved: list[logging.Handler] = []
+        from polyumi.bars import LiveBars  # rich stays out of this light module's import
+
+        self._live = LiveBars(self.progress)
 
     def __enter__(self) -> _Bars:
-        from rich.logging import RichHandler
-
-        root = logging.getLogger()
-        self._saved = root.handlers[:]
-        root.handlers = [RichHandler(console=self.progress.console, show_path=False, show_time=False)]
-        self.progress.start()
+        self._live.__enter__()
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.progress.stop()
-        logging.getLogger().handlers = self._saved
+        self._live.__exit__(exc_type, exc, tb)
 
     def __call__(self, event: ClassifierProgress) -> None:
         key = "read" if event.stage == "read" else f"seed {event.seed}"

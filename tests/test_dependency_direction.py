@@ -19,8 +19,8 @@ ALLOWED = {
     "polyumi.firmware": ("polyumi.firmware", "polyumi.hardware"),
     # the wire protocol, the shared lighting law, and the simulated board for --sim
     "polyumi.daemon": ("polyumi.daemon", "polyumi.firmware", "polyumi.hardware"),
-    "polyumi.host": ("polyumi.host", "polyumi.learning", "polyumi.daemon.session", "polyumi.hardware"),
-    "polyumi.learning": ("polyumi.learning",),
+    "polyumi.host": ("polyumi.host", "polyumi.learning", "polyumi.daemon.session", "polyumi.hardware", "polyumi.bars"),
+    "polyumi.learning": ("polyumi.learning", "polyumi.bars"),  # polyumi.bars: rich progress bars, no device code
 }
 DEVICE_LIBS = ("serial", "alsaaudio", "bleak", "picamera2", "libcamera", "fastapi", "uvicorn", "mujoco", "franky")
 

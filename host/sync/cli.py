@@ -5,14 +5,11 @@ Registered on the root app (polyumi/cli.py) as `app.command("sync")(sync_cmd)`.
 
 from __future__ import annotations
 
-import logging
 import threading
 from pathlib import Path
-from types import TracebackType
 
 import typer
 from rich.console import Console
-from rich.logging import RichHandler
 from rich.progress import (
     BarColumn,
     DownloadColumn,
@@ -23,36 +20,22 @@ from rich.progress import (
     TransferSpeedColumn,
 )
 
+from polyumi.bars import LiveBars
 from polyumi.host.errors import HostError
 from polyumi.host.sync.engine import ProgressEvent, SyncEngine, SyncOptions, SyncReport
 
 EXIT_INTERRUPTED = 130  # the shell's convention for SIGINT
 
 
-class Bars:
+class Bars(LiveBars):
     """One bar per file being fetched (bytes, rate, time left) and one for the total."""
 
     def __init__(self, console: Console) -> None:
-        self.progress = Progress(TextColumn("{task.description}", markup=False), BarColumn(), DownloadColumn(),
-                                 TransferSpeedColumn(), TimeRemainingColumn(), console=console, transient=False)
+        super().__init__(Progress(TextColumn("{task.description}", markup=False), BarColumn(), DownloadColumn(),
+                                  TransferSpeedColumn(), TimeRemainingColumn(), console=console, transient=False))
         self.total = self.progress.add_task("total", total=0)
         self._files: dict[tuple[str, str, str], TaskID] = {}
         self._lock = threading.Lock()
-        self._saved: list[logging.Handler] = []
-
-    def __enter__(self) -> Bars:
-        root = logging.getLogger()
-        self._saved = root.handlers[:]
-        # Log lines go above the bars instead of through them.
-        handler = RichHandler(console=self.progress.console, show_path=False, show_time=False)
-        root.handlers = [handler]
-        self.progress.start()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.progress.stop()
-        logging.getLogger().handlers = self._saved
 
     def handle(self, event: ProgressEvent) -> None:
         """The engine's progress callback (called from the gripper threads)."""

@@ -6,42 +6,25 @@ log lines (every `log_every` steps) are the progress report, which suits log fil
 
 from __future__ import annotations
 
-import logging
 import math
-from types import TracebackType
 
 from rich.console import Console
-from rich.logging import RichHandler
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
+from polyumi.bars import LiveBars
 from polyumi.learning.train.loop import StepInfo
 
 
-class TrainBar:
+class TrainBar(LiveBars):
     """A context manager whose `update` is the loop's `on_step` callback."""
 
     def __init__(self, console: Console | None = None) -> None:
-        self.progress = Progress(
+        super().__init__(Progress(
             TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
             TextColumn("{task.fields[rate]} samples/s"), TimeRemainingColumn(),
             console=console or Console(stderr=True), transient=False,
-        )
+        ))
         self.task: TaskID | None = None
-        self._saved: list[logging.Handler] = []
-
-    def __enter__(self) -> TrainBar:
-        root = logging.getLogger()
-        self._saved = root.handlers[:]
-        handler = RichHandler(console=self.progress.console, show_path=False, show_time=False)
-        handler.setLevel(max((h.level for h in self._saved), default=logging.NOTSET))
-        root.handlers = [handler]
-        self.progress.start()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.progress.stop()
-        logging.getLogger().handlers = self._saved
 
     def update(self, info: StepInfo) -> None:
         loss = f"{info.loss:.4f}" if math.isfinite(info.loss) else "-"
