@@ -49,3 +49,43 @@ class HostDiskFull(SyncError):
 
 class SyncInterrupted(SyncError):
     """The sync was stopped (Ctrl-C); what was downloaded so far is kept as partial files."""
+
+
+# Deployment (issue 7): the robot side.
+#
+#     HostError
+#     └── DeployError                (deploying a policy on the FR3 or its MuJoCo twin failed)
+#         ├── SimError               (the MuJoCo scene could not be built or went unstable)
+#         ├── RobotError             (the real arm refused a command or the connection to it failed)
+#         ├── InferenceError         (the inference server answered wrongly or not at all)
+#         │   └── ServerUnavailable  (no connection after the client's retries)
+#         └── SafetyStop             (a safety rule stopped the arm; `reason` is a StopReason)
+
+
+class DeployError(HostError):
+    """Deploying a policy on the FR3 or on its simulation failed."""
+
+
+class SimError(DeployError):
+    """The MuJoCo scene could not be built (missing assets, MuJoCo warnings) or the simulation diverged."""
+
+
+class RobotError(DeployError):
+    """The real arm (franky / libfranka) refused a command or lost the connection."""
+
+
+class InferenceError(DeployError):
+    """The inference server answered with an error, a malformed message or a wrong shape."""
+
+
+class ServerUnavailable(InferenceError):
+    """The inference server could not be reached within the client's reconnection budget."""
+
+
+class SafetyStop(DeployError):
+    """A safety rule stopped the arm. `reason` names the rule (a polyumi.host.deploy.safety.StopReason value)."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"safety stop ({reason}): {detail}")
+        self.reason = reason
+        self.detail = detail
