@@ -8,6 +8,8 @@ Usage:
     polyumi dataset synth --out PATH
     polyumi train --policy vista|dp --dataset PATH --out RUN_DIR
     polyumi train-classifier --dataset PATH --out DIR
+    polyumi serve --checkpoint RUN_DIR [--host 127.0.0.1] [--port 8765]
+    polyumi deploy (--checkpoint RUN_DIR | --policy scripted | --server URL) --robot sim|fr3 --task TASK
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from polyumi.daemon.gopro.cli import app as gopro_app
 from polyumi.firmware.tools.cli import app as firmware_app
 from polyumi.firmware.tools.cli import fail
 from polyumi.firmware.tools.sim import FirmwareToolError
+from polyumi.host.deploy.cli import deploy_cmd
+from polyumi.host.deploy.server import serve_cmd
 from polyumi.host.ingest.gopro_import import import_cmd
 from polyumi.host.sync.cli import sync_cmd
 from polyumi.learning.classify_cli import train_classifier_cmd
@@ -40,6 +44,9 @@ app.command("sync")(sync_cmd)
 app.add_typer(dataset_app, name="dataset")
 app.command("train")(train_cmd)
 app.command("train-classifier")(train_classifier_cmd)
+# Deployment: mujoco, franky and torch load only when a command runs.
+app.command("serve")(serve_cmd)
+app.command("deploy")(deploy_cmd)
 
 
 def _version(value: bool) -> None:

@@ -1,0 +1,257 @@
+"""The real-arm backends (FrankyArm, FrankaHand) against franky-sim's libfranka-protocol simulator on loopback.
+
+The arm runs the default `ImpedanceGains` (the gains tuned in the MuJoCo twin carry over unchanged). The
+simulator's FR3 has joint friction (frictionloss ~1 Nm on the big joints), which bounds the steady-state error.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from polyumi.host.deploy.client import InProcessSource
+from polyumi.host.deploy.controller import ImpedanceGains
+from polyumi.host.deploy.executor import ChunkExecutor, ExecutorConfig
+from polyumi.host.deploy.loop import DeployConfig, run_episode
+from polyumi.host.deploy.safety import SafetyConfig
+from polyumi.host.deploy.types import Arm, ArmState, Gripper, SensorFrame, StopReason, Trajectory
+from polyumi.host.errors import RobotError, SafetyStop
+from polyumi.learning.data.features import ACTION_HORIZON, RATE_HZ, RawObservation, action_chunk
+from polyumi.learning.geometry import axis_angle_matrix, rotation_angle
+
+pytest.importorskip("franky", reason="the FR3 backend needs franky-control: pip install franky-control")
+pytest.importorskip("franky_sim", reason="the FR3 tests need franky-sim's simulator: pip install franky-sim")
+
+from polyumi.host.deploy.franka_hand import FrankaHand
+from polyumi.host.deploy.franky_arm import FrankyArm, tracker_gains
+
+from .franky_support import SimServer, franky_sim_server
+
+NOBODY = "127.254.254.254"  # a loopback address nothing listens on: connecting is refused at once
+
+
+# Functions, not the properties: mypy would keep a narrowed property across the calls that change it.
+def running(arm: FrankyArm) -> bool:
+    return arm.running
+
+
+def stopped(arm: FrankyArm) -> StopReason | None:
+    return arm.stopped
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[SimServer]:
+    with franky_sim_server(reflex=True) as srv:
+        yield srv
+
+
+@pytest.fixture
+def arm(server: SimServer) -> Iterator[FrankyArm]:
+    with FrankyArm(server.host, realtime=False) as a:
+        yield a
+
+
+def test_gains_map_onto_frankys_tracker() -> None:
+    ours = ImpedanceGains(translational_stiffness=[800.0, 900.0, 1000.0], rotational_stiffness=50.0,
+                          translational_clip=0.03, rotational_clip=0.25, nullspace_stiffness=5.0)
+    g = tracker_gains(ours)
+    assert g.stiffness.tolist() == [800.0, 900.0, 1000.0, 50.0, 50.0, 50.0]
+    assert g.damping is None  # ζ = 1: franky tracks the critical 2·sqrt(k) itself
+    assert g.max_delta_tau == pytest.approx(1.0)  # the FR3's 1000 Nm/s = libfranka's 1 Nm per 1 ms cycle
+    assert g.translational_error_clip.tolist() == [0.03] * 3
+    assert g.rotational_error_clip.tolist() == [0.25] * 3
+    assert g.posture_stiffness.tolist() == [5.0] * 7
+    np.testing.assert_array_equal(g.posture_damping, ours.nullspace_damping)
+    soft = tracker_gains(ImpedanceGains(damping_ratio=0.7, max_torque_rate=500.0))
+    assert soft.damping is not None
+    np.testing.assert_allclose(soft.damping, 2 * 0.7 * np.sqrt(soft.stiffness))
+    assert soft.max_delta_tau == pytest.approx(0.5)
+
+
+def test_connection_refused_is_a_robot_error() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(RobotError, match=r"cannot connect.*FCI"):
+        FrankyArm(NOBODY, realtime=False)
+    with pytest.raises(RobotError, match=r"Franka Hand .*cannot connect"):
+        FrankaHand(NOBODY)
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_reaches_a_target(arm: FrankyArm) -> None:
+    assert isinstance(arm, Arm)
+    start = arm.state()
+    assert start.q.shape == (7,) and start.external_wrench.shape == (6,)
+    assert np.all(start.q > start.joint_lower) and np.all(start.q < start.joint_upper)
+    target = start.tcp_pose.copy()
+    target[:3, 3] += [0.03, -0.02, -0.02]  # 4.1 cm
+    target[:3, :3] = axis_angle_matrix([0.0, 0.0, 1.0], 0.15) @ target[:3, :3]
+    now = arm.now()
+    arm.set_trajectory(Trajectory(times=np.array([now + 0.4]), poses=target[None]))
+    assert running(arm)
+    seen: list[ArmState] = []
+
+    def monitor(state: ArmState) -> StopReason | None:
+        seen.append(state)
+        return None
+
+    arm.wait_until(now + 1.8, monitor=monitor)
+    end = arm.state()
+    position_error = float(np.linalg.norm(end.tcp_pose[:3, 3] - target[:3, 3]))
+    rotation_error = float(rotation_angle(end.tcp_pose[:3, :3].T @ target[:3, :3]))
+    assert position_error < 0.003, f"{position_error * 1e3:.2f} mm from the target"
+    assert rotation_error < 0.02, f"{rotation_error:.4f} rad from the target"
+    # The monitor saw a stream of fresh states (2 ms polls) and the path did not overshoot wildly.
+    times = np.array([s.t for s in seen])
+    assert len(seen) > 100 and np.all(np.diff(times) > 0)
+    travel = np.array([s.tcp_pose[:3, 3] - start.tcp_pose[:3, 3] for s in seen])
+    along = travel @ (target[:3, 3] - start.tcp_pose[:3, 3]) / 0.041**2
+    assert along.max() < 1.15 and along[-1] > 0.9
+    assert np.linalg.norm(end.tcp_twist[:3]) < 0.01  # at rest
+    assert arm.ticks > 500  # the feeder kept updating the reference
+
+    arm.stop(StopReason.DONE)
+    assert not running(arm) and stopped(arm) is StopReason.DONE
+    arm.set_trajectory(Trajectory(times=np.array([arm.now() + 0.5]), poses=start.tcp_pose[None]))
+    assert not running(arm)  # ignored after stop() until reset(), like SimArm
+    arm.reset()
+    arm.hold()
+    assert running(arm) and stopped(arm) is None
+    arm.wait_until(arm.now() + 0.2)
+    drift = float(np.linalg.norm(arm.state().tcp_pose[:3, 3] - end.tcp_pose[:3, 3]))
+    assert drift < 0.002, f"holding drifted {drift * 1e3:.2f} mm"
+
+
+def test_monitor_stops_the_arm_and_until_returns_early(arm: FrankyArm) -> None:
+    arm.hold()
+    t0 = arm.now()
+    arm.wait_until(t0 + 5.0, until=lambda: arm.now() > t0 + 0.1)
+    assert arm.now() - t0 < 0.5
+    calls = [0]
+
+    def monitor(state: ArmState) -> StopReason | None:
+        calls[0] += 1
+        return StopReason.EXTERNAL_FORCE if calls[0] >= 20 else None
+
+    with pytest.raises(SafetyStop) as info:
+        arm.wait_until(arm.now() + 5.0, monitor=monitor)
+    assert info.value.reason == StopReason.EXTERNAL_FORCE
+    assert calls[0] == 20 and stopped(arm) is StopReason.EXTERNAL_FORCE and not running(arm)
+    arm.stop(StopReason.DONE)  # idempotent: the first reason stays
+    assert stopped(arm) is StopReason.EXTERNAL_FORCE
+
+
+def test_reflex_becomes_a_robot_error_until_recovered(server: SimServer, arm: FrankyArm) -> None:
+    arm.hold()
+    arm.wait_until(arm.now() + 0.1)
+    server.reflex()  # what a collision does to an FR3: libfranka aborts the motion
+    with pytest.raises(RobotError, match=r"motion aborted by reflex.*cartesian_reflex"):
+        arm.wait_until(arm.now() + 3.0)
+    assert stopped(arm) is StopReason.ROBOT_ERROR and not running(arm)
+    message = arm.error
+    assert message is not None and "\n" not in message
+    arm.reset()
+    with pytest.raises(RobotError, match="reflex"):  # sticky: reset() does not clear a libfranka error
+        arm.hold()
+    arm.recover()  # libfranka's automatic error recovery
+    assert arm.error is None
+    arm.hold()
+    arm.wait_until(arm.now() + 0.1)
+    assert running(arm)
+
+
+def test_connection_loss_becomes_a_robot_error() -> None:
+    with franky_sim_server() as doomed:
+        arm = FrankyArm(doomed.host, realtime=False)
+        hand = FrankaHand(doomed.host)
+        arm.hold()
+        arm.wait_until(arm.now() + 0.2)
+        doomed.kill()
+        t0 = time.monotonic()
+        with pytest.raises(RobotError, match=r"the impedance tracker stopped: NetworkException.*Timeout"):
+            arm.wait_until(arm.now() + 10.0)
+        assert time.monotonic() - t0 < 4.0  # libfranka's UDP timeout is 1 s
+        assert stopped(arm) is StopReason.ROBOT_ERROR and arm.error is not None and not running(arm)
+        with pytest.raises(RobotError):  # sticky until recover()
+            arm.set_trajectory(Trajectory(times=np.array([arm.now() + 1.0]), poses=np.eye(4)[None]))
+        arm.close()
+        arm.close()
+        deadline = time.monotonic() + 4.0
+        while hand.error is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with pytest.raises(RobotError, match="connection lost"):
+            hand.command(0.01)
+        hand.close()
+
+
+class _Blind:
+    """Black frames and silence on the arm's clock: the loop's sensor side without a gripper stream."""
+
+    def __init__(self, arm: FrankyArm) -> None:
+        self.arm = arm
+
+    def read(self) -> SensorFrame:
+        return SensorFrame(t=self.arm.now(), wrist=np.zeros((240, 320, 3), np.uint8),
+                           tactile=np.zeros((162, 288, 3), np.uint8), audio=np.zeros(1600, np.float32))
+
+
+class _Reach:
+    """A policy that heads for `start_pose` + `offset` at `speed` m/s and opens the hand to `width`."""
+
+    def __init__(self, offset: np.ndarray, width: float, speed: float = 0.05) -> None:
+        self.offset, self.width, self.speed = offset, width, speed
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def predict(self, obs: RawObservation) -> np.ndarray:
+        pose = np.asarray(obs.poses[-1])
+        goal = np.asarray(obs.start_pose)[:3, 3] + self.offset
+        gap = goal - pose[:3, 3]
+        steps = np.arange(1, ACTION_HORIZON + 1) / RATE_HZ * self.speed
+        future = np.repeat(pose[None], ACTION_HORIZON, axis=0)
+        dist = float(np.linalg.norm(gap))
+        future[:, :3, 3] += gap[None] * (np.minimum(steps, dist) / max(dist, 1e-9))[:, None]
+        return action_chunk(future, np.full(ACTION_HORIZON, self.width), pose, obs.widths[-1])
+
+
+def test_runs_an_episode_through_the_deploy_loop(server: SimServer, arm: FrankyArm) -> None:
+    """The real-arm backends behind the same loop, executor and safety filter as the simulation."""
+    offset = np.array([0.0, 0.03, -0.02])
+    source = InProcessSource(_Reach(offset, width=0.06))
+    with FrankaHand(server.host) as hand:
+        start = arm.state().tcp_pose
+        try:
+            result = run_episode(arm, hand, _Blind(arm), source, ChunkExecutor(ExecutorConfig()), SafetyConfig(),
+                                 config=DeployConfig(duration_s=2.0))
+        finally:
+            source.close()
+        assert result.stop_reason is StopReason.DONE, result.detail
+        assert result.chunks >= 5
+        assert stopped(arm) is StopReason.DONE and not running(arm)
+        moved = arm.state().tcp_pose[:3, 3] - start[:3, 3]
+        assert np.linalg.norm(moved - offset) < 0.004, f"moved {np.round(moved * 1e3, 1)} mm"
+        assert hand.wait_idle(5.0) and hand.width() == pytest.approx(0.06, abs=0.005)
+
+
+def test_hand_is_event_based(server: SimServer) -> None:
+    with FrankaHand(server.host, deadband_m=0.005) as hand:
+        assert isinstance(hand, Gripper)
+        assert hand.max_width == pytest.approx(0.08)
+        t0 = time.monotonic()
+        hand.command(0.07)
+        hand.command(0.072)  # inside the deadband of the newest target: dropped
+        for width in (0.02, 0.05, 0.03):  # while the first move runs: each replaces the pending one
+            time.sleep(0.05)
+            hand.command(width)
+        assert time.monotonic() - t0 < 0.3  # command() never blocks on the hand
+        assert hand.busy and hand.target == pytest.approx(0.03)
+        assert hand.wait_idle(8.0)
+        assert hand.width() == pytest.approx(0.03, abs=0.004)
+        assert (hand.sent, hand.ignored, hand.superseded, hand.failed) == (2, 1, 2, 0)
+        hand.command(0.5)  # clipped to the stroke
+        assert hand.target == pytest.approx(hand.max_width)
+        assert hand.wait_idle(8.0)
+        assert hand.width() > 0.06

@@ -1,0 +1,456 @@
+"""The 10 Hz loop against a kinematic fake arm (fast, exact) and the MuJoCo SimArm with the inference server.
+
+The fake arm follows its trajectory exactly (the interpolator's sampling, retimed like the real backends), so
+what these tests see is the loop's own behaviour: latency handling, the watchdog, the safety stops, Ctrl-C,
+the recording.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from polyumi.host.deploy.client import InProcessSource
+from polyumi.host.deploy.executor import ChunkExecutor, ExecutorConfig
+from polyumi.host.deploy.interpolate import TrajectorySampler, limit_speed
+from polyumi.host.deploy.loop import DeployConfig, EpisodeResult, LoopStatus, run_episode
+from polyumi.host.deploy.record import RolloutRecorder
+from polyumi.host.deploy.safety import SafetyConfig
+from polyumi.host.deploy.types import Arm, ArmState, SensorFrame, StateMonitor, StopReason, Trajectory
+from polyumi.host.errors import SafetyStop
+from polyumi.learning.data.features import RawObservation, action_chunk
+from polyumi.learning.geometry import make_pose
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # the TCP pointing down
+START = make_pose(DOWN, [0.45, 0.0, 0.30])
+
+
+class FakeArm:
+    """A kinematic arm: the TCP is exactly the (speed-limited) command, sampled every `dt` of robot time."""
+
+    def __init__(self, pose: np.ndarray = START, dt: float = 0.002, interrupt_at: float | None = None) -> None:
+        self.t = 0.0
+        self.dt = dt
+        self.cmd = np.array(pose, dtype=np.float64)
+        self.twist = np.zeros(6)
+        self.sampler: TrajectorySampler | None = None
+        self.stopped: StopReason | None = None
+        self.interrupt_at = interrupt_at
+        self.commands: list[tuple[float, np.ndarray]] = []  # (t, command) every tick
+        self.holds = 0
+        self.wrench = np.zeros(6)
+        self.q = np.zeros(7)
+
+    def now(self) -> float:
+        return self.t
+
+    def state(self) -> ArmState:
+        return ArmState(t=self.t, tcp_pose=self.cmd.copy(), tcp_twist=self.twist.copy(), q=self.q.copy(),
+                        dq=np.zeros(7), external_wrench=self.wrench.copy(), joint_lower=np.full(7, -2.5),
+                        joint_upper=np.full(7, 2.5))
+
+    def set_trajectory(self, trajectory: Trajectory) -> None:
+        if self.stopped is None:
+            self.sampler = TrajectorySampler(limit_speed(trajectory, self.cmd, self.t))
+
+    def hold(self) -> None:
+        self.sampler = None
+        self.twist[:] = 0
+        self.holds += 1
+
+    def _tick(self) -> None:
+        self.t += self.dt
+        if self.sampler is not None:
+            self.sampler.sample_into(self.t, self.cmd, self.twist)
+        self.commands.append((self.t, self.cmd.copy()))
+        if self.interrupt_at is not None and self.t >= self.interrupt_at:
+            raise KeyboardInterrupt
+
+    def wait_until(self, t: float, *, monitor: StateMonitor | None = None,
+                   until: Callable[[], bool] | None = None) -> None:
+        while self.t < t - self.dt / 2:
+            self._tick()
+            if monitor is not None:
+                reason = monitor(self.state())
+                if reason is not None:
+                    self.stop(reason)
+                    raise SafetyStop(reason.value, "monitor")
+            if until is not None and until():
+                return
+
+    def stop(self, reason: StopReason) -> None:
+        if self.stopped is None:
+            self.stopped = reason
+            self.sampler = None
+            self.twist[:] = 0
+
+    def close(self) -> None:
+        pass
+
+
+class FakeGripper:
+    def __init__(self) -> None:
+        self.w = 0.05
+        self.commands: list[float] = []
+
+    def command(self, width: float) -> None:
+        self.commands.append(width)
+        self.w = width
+
+    def width(self) -> float:
+        return self.w
+
+
+class FakeSensors:
+    """Tiny frames and 16 kHz audio that follow the arm's clock (a tone, so the recording has signal)."""
+
+    def __init__(self, arm: Arm) -> None:
+        self.arm = arm
+        self.last = 0.0
+        self.reads = 0
+
+    def read(self) -> SensorFrame:
+        t = self.arm.now()
+        n = round((t - self.last) * 16000)
+        self.last = t
+        self.reads += 1
+        img = np.full((12, 16, 3), self.reads % 256, dtype=np.uint8)
+        audio = (0.1 * np.sin(np.arange(n) * 0.3)).astype(np.float32)
+        return SensorFrame(t=t, wrist=img, tactile=img[:9].copy(), audio=audio)
+
+
+class LinePolicy:
+    """Moves the TCP along +x at `speed` from wherever it observes it (a scripted policy, like the experts)."""
+
+    def __init__(self, speed: float = 0.1, offset: np.ndarray | None = None) -> None:
+        self.speed = speed
+        self.offset = np.zeros(3) if offset is None else offset  # added to every target (a bad policy)
+        self.calls = 0
+
+    def predict(self, obs: RawObservation) -> np.ndarray:
+        self.calls += 1
+        pose = np.asarray(obs.poses[-1])
+        steps = (np.arange(16) + 1.0) / 10.0
+        future = np.repeat(pose[None], 16, axis=0)
+        future[:, 0, 3] += self.speed * steps
+        future[:, :3, 3] += self.offset
+        return action_chunk(future, np.full(16, 0.04), pose, obs.widths[-1])
+
+    def reset(self, seed: int | None = None) -> None:
+        self.calls = 0
+
+
+class NeverSource:
+    """A source whose chunks never come (a hung server)."""
+
+    def __init__(self) -> None:
+        self.futures: list[Future[np.ndarray]] = []
+
+    def submit(self, obs: RawObservation) -> Future[np.ndarray]:
+        f: Future[np.ndarray] = Future()
+        self.futures.append(f)
+        return f
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+
+def run(arm: FakeArm, source: Any, *, duration: float = 2.0, safety: SafetyConfig | None = None,
+        recorder: RolloutRecorder | None = None, on_status: Callable[[LoopStatus], None] | None = None,
+        **cfg: Any) -> EpisodeResult:
+    return run_episode(arm, FakeGripper(), FakeSensors(arm), source, ChunkExecutor(ExecutorConfig()),
+                       safety or SafetyConfig(), recorder=recorder, on_status=on_status,
+                       config=DeployConfig(duration_s=duration, **cfg))
+
+
+def max_step(arm: FakeArm) -> float:
+    """The largest change of the command between consecutive ticks (m)."""
+    p = np.array([c[:3, 3] for _, c in arm.commands])
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).max())
+
+
+@pytest.fixture
+def source() -> Any:
+    src = InProcessSource(LinePolicy())
+    yield src
+    src.close()
+
+
+def test_an_episode_tracks_a_scripted_policy(source: InProcessSource) -> None:
+    arm = FakeArm()
+    result = run(arm, source, duration=2.0, blocking=True)
+    assert result.stop_reason is StopReason.DONE
+    assert result.steps == 21  # ticks at 0, 0.1, ..., 2.0 s
+    assert arm.stopped is StopReason.DONE
+    moved = arm.cmd[0, 3] - START[0, 3]
+    assert 0.17 < moved < 0.21  # 0.1 m/s for 2 s
+    assert result.latency["median"] == pytest.approx(0.0, abs=1e-9)
+    assert max_step(arm) < 0.1 * arm.dt * 1.5  # smooth at 0.1 m/s
+
+
+def test_latency_injection_150ms_tracks_without_jumps(source: InProcessSource) -> None:
+    """A chunk that comes 150 ms after its observation: the late actions are skipped, the rest is ensembled,
+    and the command moves continuously at the policy's speed."""
+    arm = FakeArm()
+    result = run(arm, source, duration=3.0, latency_s=0.15, blocking=True)
+    assert result.stop_reason is StopReason.DONE
+    assert result.latency["median"] == pytest.approx(0.15, abs=0.003)
+    assert result.skipped >= result.chunks  # the action at +0.1 s is always late
+    assert result.holds == 0
+    moved = arm.cmd[0, 3] - START[0, 3]
+    assert 0.25 < moved < 0.31
+    t = np.array([t for t, _ in arm.commands])
+    speeds = np.linalg.norm(np.diff([c[:3, 3] for _, c in arm.commands], axis=0), axis=1) / arm.dt
+    # the first chunk starts from rest 150 ms late: the arm catches up at the speed limit, then no jumps
+    assert speeds[t[1:] > 0.5].max() < 0.1 * 1.2
+    assert np.abs(np.array([c[1, 3] for _, c in arm.commands])).max() < 1e-6  # stays on the line
+
+
+def test_the_watchdog_holds_then_stops_the_arm() -> None:
+    arm = FakeArm()
+    src = NeverSource()
+    safety = SafetyConfig(hold_after_s=0.5, stop_after_s=1.2)
+    result = run(arm, src, duration=5.0, safety=safety)
+    assert result.stop_reason is StopReason.STALE_CHUNK
+    assert arm.stopped is StopReason.STALE_CHUNK
+    assert result.holds == 1 and arm.holds == 1
+    assert result.duration_s == pytest.approx(1.2, abs=0.01)
+    assert src.futures[0].cancelled()  # the request is given up
+
+
+def test_the_watchdog_stops_a_blocking_run_too() -> None:
+    arm = FakeArm()
+    result = run(arm, NeverSource(), duration=5.0, safety=SafetyConfig(hold_after_s=0.05, stop_after_s=0.1),
+                 blocking=True)
+    assert result.stop_reason is StopReason.STALE_CHUNK
+    assert arm.stopped is StopReason.STALE_CHUNK
+
+
+def test_a_late_chunk_after_a_hold_resumes_from_the_held_pose() -> None:
+    class SlowFirst:
+        def __init__(self) -> None:
+            self.inner = LinePolicy(speed=0.03)
+            self.n = 0
+
+        def submit(self, obs: RawObservation) -> Future[np.ndarray]:
+            f: Future[np.ndarray] = Future()
+            self.n += 1
+            f.set_result(self.inner.predict(obs))
+            return f
+
+        def reset(self, seed: int | None = None) -> None:
+            pass
+
+    arm = FakeArm()
+    # latency 0.7 s > hold_after 0.5 s: every chunk comes after a hold, and is still applied
+    result = run(arm, SlowFirst(), duration=3.0, safety=SafetyConfig(hold_after_s=0.5, stop_after_s=2.0),
+                 latency_s=0.7)
+    assert result.stop_reason is StopReason.DONE
+    assert result.holds >= 2
+    # resuming from the held pose: the arm catches up with the late chunk at the speed limit, never faster
+    assert max_step(arm) <= 0.25 * arm.dt * 1.001
+    assert arm.cmd[0, 3] - START[0, 3] > 0.03
+
+
+def test_a_workspace_violation_is_blocked() -> None:
+    """A policy whose targets lie 15 cm above the box: stopped before the arm gets there."""
+    arm = FakeArm()
+    src = InProcessSource(LinePolicy(offset=np.array([0.0, 0.0, 0.6])))
+    try:
+        result = run(arm, src, duration=2.0, blocking=True)
+    finally:
+        src.close()
+    assert result.stop_reason is StopReason.WORKSPACE
+    assert "outside the workspace box" in result.detail
+    assert arm.stopped is StopReason.WORKSPACE
+    assert max((c[2, 3] for _, c in arm.commands), default=arm.cmd[2, 3]) <= START[2, 3] + 1e-9  # never commanded
+
+
+def test_targets_slightly_outside_are_clipped_onto_the_box() -> None:
+    safety = SafetyConfig(workspace_max=np.array([0.80, 0.45, 0.31]))
+    arm = FakeArm()
+    src = InProcessSource(LinePolicy(offset=np.array([0.0, 0.0, 0.015])))
+    try:
+        result = run(arm, src, duration=1.0, safety=safety, blocking=True)
+    finally:
+        src.close()
+    assert result.stop_reason is StopReason.DONE
+    assert result.clipped > 0
+    assert max(c[2, 3] for _, c in arm.commands) <= 0.31 + 1e-9
+
+
+def test_an_external_force_stops_the_arm(source: InProcessSource) -> None:
+    arm = FakeArm()
+    arm.wrench[:3] = [0.0, 0.0, 80.0]
+    result = run(arm, source, duration=1.0, blocking=True)
+    assert result.stop_reason is StopReason.EXTERNAL_FORCE
+    assert "80.0 N above 60.0 N" in result.detail
+    assert result.duration_s == pytest.approx(0.02, abs=0.005)  # the force window
+
+
+def test_ctrl_c_inside_the_loop_stops_the_arm_cleanly(source: InProcessSource) -> None:
+    arm = FakeArm(interrupt_at=0.55)
+    result = run(arm, source, duration=3.0, blocking=True)
+    assert result.stop_reason is StopReason.INTERRUPTED
+    assert arm.stopped is StopReason.INTERRUPTED
+    assert result.duration_s == pytest.approx(0.55, abs=0.01)
+
+
+def test_ctrl_c_in_the_status_callback_stops_the_arm(source: InProcessSource) -> None:
+    seen: list[LoopStatus] = []
+
+    def status(s: LoopStatus) -> None:
+        seen.append(s)
+        if s.steps == 4:
+            raise KeyboardInterrupt
+
+    arm = FakeArm()
+    result = run(arm, source, duration=3.0, on_status=status, blocking=True)
+    assert result.stop_reason is StopReason.INTERRUPTED and arm.stopped is StopReason.INTERRUPTED
+    assert [s.steps for s in seen] == [1, 2, 3, 4]
+    assert seen[-1].t == pytest.approx(0.3, abs=1e-6) and seen[-1].chunks >= 1
+
+
+def test_an_inference_error_stops_the_arm() -> None:
+    class Broken:
+        def predict(self, obs: RawObservation) -> np.ndarray:
+            raise RuntimeError("CUDA out of memory")
+
+        def reset(self, seed: int | None = None) -> None:
+            pass
+
+    arm = FakeArm()
+    src = InProcessSource(Broken())
+    try:
+        result = run(arm, src, duration=1.0, blocking=True)  # deterministic: the error is seen at once
+    finally:
+        src.close()
+    assert result.stop_reason is StopReason.INFERENCE
+    assert "CUDA out of memory" in result.detail
+    assert arm.stopped is StopReason.INFERENCE
+
+
+def test_the_observation_has_the_training_history_and_audio_window() -> None:
+    seen: list[RawObservation] = []
+
+    class Spy(LinePolicy):
+        def predict(self, obs: RawObservation) -> np.ndarray:
+            seen.append(obs)
+            return super().predict(obs)
+
+    arm = FakeArm()
+    src = InProcessSource(Spy())
+    try:
+        run(arm, src, duration=1.0, blocking=True)
+    finally:
+        src.close()
+    assert len(seen) >= 3
+    first, later = seen[0], seen[-1]
+    assert len(first.poses) == 2 and np.array_equal(first.poses[0], first.poses[1])  # padded at the start
+    assert first.audio.shape == (8000,) and not first.audio.any()  # zero-padded, nothing before t = 0
+    assert later.poses[1][0, 3] - later.poses[0][0, 3] == pytest.approx(0.01, abs=2e-3)  # 0.1 s apart at 0.1 m/s
+    assert later.audio.shape == (8000,) and later.audio[-1600:].any()
+    assert np.array_equal(later.start_pose, START)
+
+
+def test_the_rollout_is_recorded_in_the_episode_store(tmp_path: Path, source: InProcessSource) -> None:
+    from polyumi.learning.store import EpisodeStore, EpisodeStoreWriter
+
+    store = tmp_path / "rollouts.zarr"
+    with EpisodeStoreWriter(store) as writer:
+        rec = RolloutRecorder(writer, "line", provenance={"robot": "fake", "policy": "scripted", "seed": 3})
+        result = run(FakeArm(), source, duration=1.5, recorder=rec, blocking=True)
+    assert result.episode_id == "ep000000"
+    st = EpisodeStore(store)
+    assert st.verify() == []
+    ep = st.episode(0)
+    assert ep.meta.task == "line" and ep.meta.success is None
+    assert ep.meta.provenance["policy"] == "scripted" and ep.meta.provenance["software"].startswith("polyumi")
+    assert ep.meta.quality["stop_reason"] == "done"
+    assert len(ep.wrist.t) == result.steps == 16
+    assert ep.wrist.frames[0].shape == (12, 16, 3) and ep.tactile.frames[0].shape == (9, 16, 3)
+    assert ep.pose_t[0] == 0.0 and ep.pose_t[-1] == pytest.approx(1.5, abs=0.011)
+    assert np.median(np.diff(ep.pose_t)) == pytest.approx(0.01, abs=1e-3)  # 100 Hz
+    assert ep.pose[-1][0, 3] - ep.pose[0][0, 3] == pytest.approx(0.14, abs=0.02)
+    assert ep.audio.window(1.5, 0.5).any()
+    assert len(ep.gripper_t) == 16
+
+
+def test_config_is_validated() -> None:
+    from polyumi.host.errors import DeployError
+
+    with pytest.raises(DeployError, match="duration_s"):
+        DeployConfig(duration_s=-1)
+    with pytest.raises(DeployError, match="expected a task or"):
+        run_episode(FakeArm(), FakeGripper(), FakeSensors(FakeArm()), NeverSource(), ChunkExecutor(),
+                    SafetyConfig())
+
+
+def test_sim_arm_with_a_server_delayed_150ms_tracks_without_jumps() -> None:
+    """The MuJoCo FR3, paced to the wall clock, driven through the TCP inference server that sleeps 150 ms
+    before each prediction: the chunks come ~150 ms late, and the TCP still moves smoothly along the line."""
+    pytest.importorskip("mujoco")
+    from polyumi.host.deploy.client import InferenceClient
+    from polyumi.host.deploy.server import InferenceServer
+    from polyumi.host.sim.robot import SimArm
+    from polyumi.host.sim.scene import build_scene
+
+    scene = build_scene()
+    arm = SimArm(scene, realtime=True)
+    start = arm.state().tcp_pose
+    speeds: list[float] = []
+    lateral: list[float] = []
+    times: list[float] = []
+    lock = threading.Lock()
+
+    class Spy:
+        def __call__(self, s: LoopStatus) -> None:
+            st = arm.state()
+            with lock:
+                speeds.append(float(np.linalg.norm(st.tcp_twist[:3])))
+                lateral.append(float(abs(st.tcp_pose[1, 3] - start[1, 3])))
+                times.append(s.t)
+
+    with InferenceServer(LinePolicy(speed=0.08), port=0, delay_s=0.15) as server:
+        client = InferenceClient(server.url, timeout_s=2.0)
+        try:
+            result = run_episode(arm, arm.gripper, FakeSensors(arm), client, ChunkExecutor(ExecutorConfig()),
+                                 SafetyConfig(), on_status=Spy(), config=DeployConfig(duration_s=2.0))
+        finally:
+            client.close()
+    assert result.stop_reason is StopReason.DONE, result.detail
+    # 150 ms of wall clock on the robot clock (a loaded machine paces the simulation slower than real time, which
+    # shortens it; the deterministic skip counts are the fake arm's test above)
+    assert result.latency["median"] >= 0.075
+    moved = arm.state().tcp_pose[0, 3] - start[0, 3]
+    assert 0.08 < moved < 0.18
+    assert max(speeds) < 0.08 * 2.0  # the late first chunk: a catch-up from rest, within the speed limit
+    assert max(v for v, t in zip(speeds, times, strict=True) if t > 0.5) < 0.08 * 1.6  # no jump at the switches
+    assert max(lateral) < 0.01
+
+
+def test_deadlines_inside_a_control_tick_do_not_stall_the_loop(source: InProcessSource) -> None:
+    """A coarse control period (10 ms) and an injected latency off its grid (123 ms): the arm counts a time
+    within half a tick as reached; the loop must take that as reached too, not wait for it forever."""
+    arm = FakeArm(dt=0.01)
+    result = run(arm, source, duration=1.0, latency_s=0.123, blocking=True,
+                 safety=SafetyConfig(hold_after_s=0.1005, stop_after_s=0.5005))
+    assert result.stop_reason is StopReason.DONE, result.detail
+    assert result.steps == 11 and result.holds >= 1
+
+
+def test_an_unexpected_error_stops_the_arm_and_propagates(source: InProcessSource) -> None:
+    def broken(s: LoopStatus) -> None:
+        if s.steps == 2:
+            raise ValueError("a bug in a status callback")
+
+    arm = FakeArm()
+    with pytest.raises(ValueError, match="a bug"):
+        run(arm, source, duration=1.0, on_status=broken, blocking=True)
+    assert arm.stopped is StopReason.ROBOT_ERROR
