@@ -164,6 +164,8 @@ class Recorder:
         self._last_duty: float | None = None
         self._free_now: int | None = None
         self.latest_jpeg: bytes | None = None  # for the preview; never blocks the recording
+        self._audio_listeners: tuple[Callable[[AudioChunk], None], ...] = ()  # live audio taps (web API)
+        self._listeners_lock = threading.Lock()  # not `_lock`: a stop may hold that while it finalizes
         # CPU the daemon spends in the device threads' callbacks (one counter per thread: no races)
         self.frame_callback_cpu_ns = 0
         self.audio_callback_cpu_ns = 0
@@ -407,10 +409,27 @@ class Recorder:
             self.start_latencies_ns.append(writer.first_frame_ns - origin)
             self._latency_origin_ns = None
 
+    def add_audio_listener(self, listener: Callable[[AudioChunk], None]) -> Callable[[], None]:
+        """Also hand every captured period to `listener` (on the capture thread: it must not block);
+        the returned function removes it. The device is opened once, whoever listens."""
+        with self._listeners_lock:
+            self._audio_listeners = (*self._audio_listeners, listener)
+
+        def remove() -> None:
+            with self._listeners_lock:
+                self._audio_listeners = tuple(x for x in self._audio_listeners if x is not listener)
+
+        return remove
+
     def _on_audio(self, chunk: AudioChunk) -> None:
         t_cpu = time.thread_time_ns()
         try:
             self._handle_audio(chunk)
+            for listener in self._audio_listeners:  # a tuple swapped whole: no lock on the capture thread
+                try:
+                    listener(chunk)
+                except Exception:  # a listener never disturbs the capture
+                    logger.exception("audio listener failed")
         finally:
             self.audio_callback_cpu_ns += time.thread_time_ns() - t_cpu
 

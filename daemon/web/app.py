@@ -1,11 +1,11 @@
 """The daemon's HTTP API and the status page (docs/web-api.md).
 
-Every route only reads `Recorder.status()` / `Recorder.latest_jpeg` or calls a `Recorder` method;
-the web layer owns no hardware. Control and data endpoints need the Bearer token. Bad input of
-any kind gets a 4xx with a plain-words `detail`: request bodies are capped by a pure ASGI
-middleware (413), models bound every field (422), daemon errors map onto 409/503/507, and a
-locked-out client gets 429 before anything runs. No CORS: a page from another origin cannot
-read the answers, and a preflight is never granted.
+Every route only reads `Recorder.status()` / `Recorder.latest_jpeg`, taps the captured audio or
+calls a `Recorder` method; the web layer owns no hardware. Control and data endpoints need the
+Bearer token. Bad input of any kind gets a 4xx with a plain-words `detail`: request bodies are
+capped by a pure ASGI middleware (413), models bound every field (422), daemon errors map onto
+409/503/507, and a locked-out client gets 429 before anything runs. No CORS: a page from another
+origin cannot read the answers, and a preflight is never granted.
 """
 
 from __future__ import annotations
@@ -444,6 +444,16 @@ def _control_router(recorder: Recorder, index: SessionIndex, streams: Streams, s
                                  "description": "One JPEG part per new frame, at most `preview_fps` a second."}})
     async def preview() -> Response:
         return StreamingResponse(streams.preview(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+
+    @router.get("/audio/live", summary="Live contact audio (raw s16le mono PCM)", response_class=StreamingResponse,
+                responses={200: {"content": {"application/octet-stream": {}},
+                                 "description": "The contact channel as it is captured: little-endian int16, "
+                                                "mono, at `X-Sample-Rate` (16000 by default)."}})
+    async def audio_live() -> Response:
+        audio = recorder.config.audio
+        return StreamingResponse(streams.audio_live(), media_type="application/octet-stream",
+                                 headers={"X-Sample-Rate": str(audio.sample_rate), "X-Channels": "1",
+                                          "X-Sample-Format": "s16le", "X-Accel-Buffering": "no"})
 
     @router.get("/events", summary="Live status and session list (server-sent events)",
                 response_class=StreamingResponse,

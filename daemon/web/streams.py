@@ -1,17 +1,20 @@
-"""The live streams: server-sent events (status, sessions) and the multipart tactile preview.
+"""The live streams: server-sent events (status, sessions), the multipart tactile preview and live audio.
 
-Both are async generators that poll what the recorder already holds (`status()`, the latest
-JPEG) at a low rate: the recording threads never wait for a client, nothing is decoded or
-encoded, and ten clients cost ten cheap polls. The status snapshot and the sessions listing are
-shared between clients (one computation per period, whoever asks first), and blocking calls run
-in worker threads so the event loop stays free. A stream ends within one poll period when its
-client goes away (Starlette cancels it) or when the server stops (`StreamControl.stopping`).
+All are async generators that poll what the recorder already holds (`status()`, the latest
+JPEG, the audio periods its capture callback hands on) at a low rate: the recording threads never
+wait for a client, nothing is decoded or encoded, and ten clients cost ten cheap polls. The status
+snapshot and the sessions listing are shared between clients (one computation per period, whoever
+asks first), and blocking calls run in worker threads so the event loop stays free. A stream ends
+within one poll period when its client goes away (Starlette cancels it) or when the server stops
+(`StreamControl.stopping`).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -20,6 +23,7 @@ from typing import Any
 import anyio
 import anyio.to_thread
 
+from polyumi.daemon.devices.audio import AudioChunk
 from polyumi.daemon.recorder import Recorder
 from polyumi.daemon.web.sessions import SessionIndex, finite, list_signature
 
@@ -30,6 +34,8 @@ STATUS_EVERY_S = 5.0  # a status event at least this often, changed or not
 SESSIONS_EVERY_S = 1.0  # how often the sessions listing is looked at
 PING_EVERY_S = 15.0
 BOUNDARY = "frame"
+AUDIO_QUEUE_S = 1.0  # live audio a slow client may fall behind by before its oldest periods are dropped
+AUDIO_POLL_S = 0.01
 
 
 def status_dict(recorder: Recorder) -> dict[str, Any]:
@@ -87,8 +93,32 @@ def _event(name: str, data: Any) -> bytes:
     return f"event: {name}\ndata: {json.dumps(finite(data), separators=(',', ':'), allow_nan=False)}\n\n".encode()
 
 
+class AudioClient:
+    """One live-audio client's bounded queue of s16le mono periods, filled on the capture thread.
+
+    The capture thread only appends (never waits); when the client falls `AUDIO_QUEUE_S` behind, the
+    oldest period is dropped and counted, so a slow client loses audio instead of stalling the capture.
+    """
+
+    def __init__(self, channel: int, periods: int) -> None:
+        self.channel = channel
+        self.queue: collections.deque[bytes] = collections.deque(maxlen=max(periods, 2))
+        self.dropped = 0  # periods lost to a slow client
+
+    def __call__(self, chunk: AudioChunk) -> None:
+        if len(self.queue) == self.queue.maxlen:
+            self.dropped += 1
+        self.queue.append(chunk.samples[:, self.channel].astype("<i2").tobytes())
+
+    def drain(self) -> bytes:
+        parts = []
+        while self.queue:
+            parts.append(self.queue.popleft())
+        return b"".join(parts)
+
+
 class Streams:
-    """The generators behind `GET /api/events` and `GET /api/preview` for one recorder."""
+    """The generators behind `GET /api/events`, `GET /api/preview` and `GET /api/audio/live` for one recorder."""
 
     def __init__(self, recorder: Recorder, index: SessionIndex, control: StreamControl, preview_fps: float) -> None:
         self.recorder = recorder
@@ -153,3 +183,23 @@ class Streams:
                     break
         finally:
             self.open_streams -= 1
+
+    async def audio_live(self) -> AsyncIterator[bytes]:
+        """The contact channel as raw s16le mono PCM at the capture rate, from the periods captured after the
+        client connected. It taps the recorder's capture callback (the device is opened once); each client has
+        its own bounded queue (`AudioClient`)."""
+        audio = self.recorder.config.audio
+        client = AudioClient(audio.contact_channel, math.ceil(AUDIO_QUEUE_S * 1000 / audio.period_ms))
+        remove = self.recorder.add_audio_listener(client)
+        self.open_streams += 1
+        try:
+            while not self.control.stopping:
+                data = client.drain()
+                if data:
+                    yield data
+                await anyio.sleep(AUDIO_POLL_S)
+        finally:
+            remove()
+            self.open_streams -= 1
+            if client.dropped:
+                logger.info("live audio client fell behind: %d periods dropped", client.dropped)

@@ -68,6 +68,9 @@ class DeployOptions:
     device: str = "auto"
     blind: bool = False
     robot_rt: bool = True  # libfranka's real-time scheduling (False: franky-sim, a desk test)
+    wrist_camera: str | None = None  # --robot fr3: the wrist view for cv2.VideoCapture (index, /dev/videoN, URL)
+    gripper: str | None = None  # --robot fr3: the gripper daemon's base URL (tactile preview, live audio)
+    gripper_token: str | None = None  # its API token (never recorded)
     server_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
@@ -86,10 +89,19 @@ class DeployOptions:
                 raise DeployError("--policy scripted needs the simulated task's state: use --robot sim")
             if self.duration_s is None:
                 raise DeployError("--robot fr3: give the episode length with --duration SECONDS")
-            if not self.blind:
-                raise DeployError("--robot fr3: the PolyUMI gripper's live camera/audio stream into the robot loop "
-                                  "is not available yet; --blind runs with black frames and silence (bring-up "
+            live = {"--wrist-camera": self.wrist_camera, "--gripper": self.gripper,
+                    "--gripper-token": self.gripper_token}
+            if self.blind and any(live.values()):
+                raise DeployError(f"--blind runs without the gripper's sensors: drop "
+                                  f"{', '.join(k for k, v in live.items() if v)}")
+            if not self.blind and not all(live.values()):
+                raise DeployError(f"--robot fr3 needs the gripper's live sensors: give "
+                                  f"{', '.join(k for k, v in live.items() if not v)} (the token also from "
+                                  "$POLYUMI_GRIPPER_TOKEN), or --blind for black frames and silence (bring-up "
                                   "against franky-sim or a desk test only)")
+        elif self.wrist_camera or self.gripper or self.gripper_token:
+            raise DeployError("--wrist-camera/--gripper/--gripper-token are for --robot fr3 (the simulation renders "
+                              "its own sensors)")
         if self.episodes < 1:
             raise DeployError(f"--episodes: expected >= 1, got {self.episodes}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -210,7 +222,8 @@ def _sim_episode(opts: DeployOptions, seed: int) -> Iterator[_Episode]:
 
 
 class _RealRig:
-    """The FR3 and its hand, connected once for all episodes."""
+    """The FR3, its hand and the gripper's live sensors (or blank ones with --blind), connected once for all
+    episodes."""
 
     def __init__(self, opts: DeployOptions) -> None:
         from polyumi.host.deploy.franka_hand import FrankaHand
@@ -218,24 +231,44 @@ class _RealRig:
 
         if opts.robot_ip is None:
             raise DeployError("--robot fr3 needs --robot-ip IP")
-        self.arm = FrankyArm(opts.robot_ip, realtime=opts.robot_rt)
+        self.sensors: Any = None
+        if not opts.blind:  # first: a wrong token or an unplugged camera fails before the arm is touched
+            from polyumi.host.deploy.live import LiveSensors
+
+            assert opts.wrist_camera and opts.gripper and opts.gripper_token  # DeployOptions checked them
+            self.sensors = LiveSensors.open(opts.wrist_camera, opts.gripper, opts.gripper_token)
+        try:
+            self.arm = FrankyArm(opts.robot_ip, realtime=opts.robot_rt)
+        except BaseException:
+            if self.sensors is not None:
+                self.sensors.close()
+            raise
+        if self.sensors is not None:
+            self.sensors.clock = self.arm.now  # frames stamped on the robot's clock
+        else:
+            self.sensors = BlankSensors(self.arm.now)
         try:
             self.hand = FrankaHand(opts.robot_ip)
         except BaseException:
             self.arm.close()
+            self.sensors.close()
             raise
 
     @contextmanager
     def episode(self) -> Iterator[_Episode]:
         self.arm.reset()
-        yield _Episode(arm=self.arm, gripper=self.hand, sensors=BlankSensors(self.arm.now), task=None,
-                       start_pose=None, expert=None)
+        self.sensors.read()  # drop the audio gathered between episodes
+        yield _Episode(arm=self.arm, gripper=self.hand, sensors=self.sensors, task=None, start_pose=None,
+                       expert=None)
 
     def close(self) -> None:
         try:
             self.hand.close()
         finally:
-            self.arm.close()
+            try:
+                self.arm.close()
+            finally:
+                self.sensors.close()
 
 
 def _shared_source(opts: DeployOptions, stack: ExitStack) -> tuple[Any, dict[str, Any]]:
@@ -278,7 +311,8 @@ def run_deploy(opts: DeployOptions, on_status: Callable[[int, LoopStatus], None]
     results: list[dict[str, Any]] = []
     interrupted = False
     wall0 = time.monotonic()
-    settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()}
+    settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()
+                                if k != "gripper_token"}  # a secret: never in deploy.json
     with ExitStack() as stack:
         writer = None
         if opts.out is not None:
@@ -309,7 +343,8 @@ def run_deploy(opts: DeployOptions, on_status: Callable[[int, LoopStatus], None]
                         recorder = RolloutRecorder(writer, opts.task, scene=f"{opts.robot}-{opts.task}", provenance={
                             "robot": opts.robot, "robot_ip": opts.robot_ip, "policy": opts.policy_kind,
                             "seed": seed, "episode_index": i, "realtime": opts.realtime,
-                            "injected_latency_s": opts.latency_s, "blind": opts.blind, **source_info})
+                            "injected_latency_s": opts.latency_s, "blind": opts.blind,
+                            "wrist_camera": opts.wrist_camera, "gripper": opts.gripper, **source_info})
                     cfg = DeployConfig(duration_s=duration, latency_s=opts.latency_s,
                                        blocking=opts.robot == "sim" and not opts.realtime, seed=seed)
                     status = _for_episode(on_status, i)
@@ -425,6 +460,13 @@ def deploy_cmd(
     device: str = typer.Option("auto", "--device", help="With --checkpoint: auto, cpu, cuda or cuda:N."),
     blind: bool = typer.Option(False, "--blind", help="--robot fr3 without the gripper's sensors: black frames "
                                "and silence (bring-up only)."),
+    wrist_camera: str | None = typer.Option(None, "--wrist-camera", metavar="DEV", help="--robot fr3: the wrist "
+                                            "camera for OpenCV: an index (0), /dev/videoN or a stream URL."),
+    gripper: str | None = typer.Option(None, "--gripper", metavar="URL", help="--robot fr3: the gripper daemon, "
+                                       "e.g. http://gripper.local:8080 (tactile preview, live contact audio)."),
+    gripper_token: str | None = typer.Option(None, "--gripper-token", metavar="TOKEN",
+                                             envvar="POLYUMI_GRIPPER_TOKEN", show_envvar=True,
+                                             help="The daemon's API token (`polyumi daemon token`)."),
     robot_rt: bool = typer.Option(True, "--rt/--no-rt", help="libfranka real-time scheduling (--no-rt: "
                                   "franky-sim or a desk test without a PREEMPT_RT kernel)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No live status line."),
@@ -439,6 +481,8 @@ def deploy_cmd(
     Usage: polyumi deploy --policy scripted --robot sim --task wipe --episodes 5
            polyumi deploy --checkpoint runs/wipe --robot sim --task wipe --episodes 20 --seed 100
            polyumi deploy --server tcp://gpu-box:8765 --robot sim --task wipe --realtime
+           polyumi deploy --server tcp://gpu-box:8765 --robot fr3 --robot-ip 172.16.0.2 --task wipe --duration 30
+               --wrist-camera /dev/video0 --gripper http://gripper.local:8080 --gripper-token TOKEN
     """
     if out is None and not no_record:
         out = Path("deployments") / f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{task}"
@@ -446,7 +490,8 @@ def deploy_cmd(
         opts = DeployOptions(task=task, robot=robot, checkpoint=checkpoint, policy=policy, server=server,
                              robot_ip=robot_ip, episodes=episodes, out=None if no_record else out, seed=seed,
                              realtime=realtime, duration_s=duration, latency_s=latency_ms / 1e3, device=device,
-                             blind=blind, robot_rt=robot_rt)
+                             blind=blind, robot_rt=robot_rt, wrist_camera=wrist_camera, gripper=gripper,
+                             gripper_token=gripper_token)
     except DeployError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         raise typer.Exit(code=2) from exc

@@ -7,7 +7,9 @@ while something slides under load. The synthesizer models exactly those two sour
   solver jitter) excites the finger's resonances — a bank of decaying sinusoids — with an amplitude
   proportional to the rise;
 * friction: white noise, band-passed to the rubbing band, with an amplitude proportional to Σ normal force ×
-  slip speed over the contacts (the frictional power the contact dissipates, up to the friction coefficient);
+  slip speed over the contacts (the frictional power the contact dissipates, up to the friction coefficient),
+  low-passed over a few ms (two first-order stages of `friction_smoothing_s`): a solver whose contact opens and
+  closes every few steps (MuJoCo's sliding chatter, docs/sim.md) must not turn into a 150-300 Hz buzz;
 * a low noise floor (the preamp), so nothing touching means near-silence (≈ -75 dBFS), not digital zeros.
 
 `on_step` runs after every physics step (it only records two numbers per step, the 1 kHz loop stays cheap); the
@@ -40,6 +42,7 @@ class AudioParams:
     noise_floor: float = 2e-4  # rms of the microphone's self-noise
     friction_gain: float = 0.06  # rms per (N · m/s) of normal force × slip speed
     friction_band_hz: tuple[float, float] = (300.0, 3000.0)
+    friction_smoothing_s: float = 0.003  # per stage of the rub envelope's 2-stage low-pass (-27 dB at 250 Hz)
     impact_gain: float = 0.008  # peak per N of normal-force rise within one physics step
     impact_threshold_n: float = 0.05  # smaller rises per step are solver jitter, not knocks
     # (frequency Hz, decay time constant s, relative amplitude) of the finger's resonances
@@ -48,8 +51,10 @@ class AudioParams:
     buffer_s: float = 2.0  # how much un-read audio is kept
 
     def __post_init__(self) -> None:
-        if min(self.noise_floor, self.friction_gain, self.impact_gain, self.impact_threshold_n) < 0:
-            raise ValueError("noise_floor, friction_gain, impact_gain and impact_threshold_n must be >= 0")
+        if min(self.noise_floor, self.friction_gain, self.impact_gain, self.impact_threshold_n,
+               self.friction_smoothing_s) < 0:
+            raise ValueError("noise_floor, friction_gain, impact_gain, impact_threshold_n and friction_smoothing_s "
+                             "must be >= 0")
         low, high = self.friction_band_hz
         if not 0 < low < high:
             raise ValueError(f"friction_band_hz must be 0 < low < high, got {self.friction_band_hz}")
@@ -75,6 +80,8 @@ class ContactAudio:
             raise ValueError(f"friction band top {high} Hz is above Nyquist for {sample_rate} Hz")
         self._seed = seed
         self._capacity = math.ceil(self.params.buffer_s / timestep)
+        tau = self.params.friction_smoothing_s
+        self._rub_alpha = 1.0 - math.exp(-timestep / tau) if tau > 0 else 1.0
         self._bandpass = _bandpass_taps(self.params.friction_band_hz, self.sample_rate)
         self._impact_kernel = _modal_kernel(self.params.impact_modes, self.sample_rate)
         self.dropped_steps = 0
@@ -93,6 +100,7 @@ class ContactAudio:
         self._clock = 0.0  # fractional sample position where the oldest pending step starts
         self._last_force = 0.0
         self._last_rub = 0.0
+        self._rub_stages = [0.0, 0.0]  # the rub envelope's low-pass states
         self._noise_history = np.zeros(len(self._bandpass) - 1)
         self._impact_tail = np.zeros(len(self._impact_kernel) - 1)
 
@@ -109,6 +117,12 @@ class ContactAudio:
             rub = float(contacts.normal_force @ contacts.slip_speed)
         else:
             force = rub = 0.0
+        a, stages = self._rub_alpha, self._rub_stages
+        stages[0] += a * (rub - stages[0])
+        stages[1] += a * (stages[0] - stages[1])
+        if rub == 0.0 and stages[1] < 1e-9:  # a contact that has ended goes exactly silent
+            stages[0] = stages[1] = 0.0
+        rub = stages[1]
         rise = force - self._last_force - self.params.impact_threshold_n
         self._last_force = force
         if self._pending == self._capacity:  # the reader fell behind: drop the oldest step

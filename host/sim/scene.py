@@ -41,6 +41,7 @@ __all__ = [
     "FINGER_JOINTS",
     "HOME_Q",
     "MAX_WIDTH",
+    "SLIDING_SOLIMP",
     "TCP_OFFSET",
     "TORQUE_LIMITS",
     "ContactArrays",
@@ -65,6 +66,13 @@ ARM_HULL_GROUP = 5
 CAMERA_GEOM_GROUPS = (0, 1, ARM_HULL_GROUP)
 MAX_WIDTH = 0.09  # m, total finger opening (each finger slides 0 .. MAX_WIDTH / 2)
 FINGER_JOINTS = ("polyumi_finger_tactile", "polyumi_finger_plain")
+# solimp for surfaces a tool slides on under load (give it to BOTH geoms of the pair, or to the one with the
+# higher priority; equal priorities average the two). MuJoCo's default dmin 0.9 makes the contact stiff from
+# the first micrometre, and its convex friction model pushes a sliding contact apart (the damping term acts on
+# mu * slip speed: ~mm of lift at 0.07 m/s, mu 0.35), so a pressed tool hops off and back every 3-6 ms (48 % of
+# the 1 ms steps without force, std/mean 0.97 at a 13 N press). dmin 0 lets the impedance grow with the
+# penetration like a compliant felt (0.26 mm at 16 N): steady contact, std/mean 0.02 (docs/sim.md).
+SLIDING_SOLIMP = (0.0, 0.95, 0.001, 0.5, 2.0)
 
 # End-effector geometry (m, in the end-effector frame described in the module docstring).
 FLANGE_Z = 0.107  # link7 frame -> flange, as in Menagerie's Panda hand

@@ -45,6 +45,7 @@ from polyumi.host.sim.experts import (
     task_rotation,
     wipe_expert,
 )
+from polyumi.host.sim.scene import SLIDING_SOLIMP
 from polyumi.learning.geometry import axis_angle_matrix, make_pose, quat_from_matrix
 
 if TYPE_CHECKING:
@@ -116,8 +117,9 @@ class _ContactLog:
     """Contact bookkeeping at the check rate: first touch, total contact time, the longest gap, forces.
 
     The normal force is low-passed (first order, `filter_s`) before any threshold: a tool sliding under
-    friction on MuJoCo's soft contacts chatters at ~100–300 Hz (the contact opens and closes by a few µm with
-    0 ↔ 2× the mean force), which is not a loss of contact; the filtered force is the mean the tool presses with.
+    friction on MuJoCo's default soft contacts chatters at ~100–300 Hz (0 ↔ 2× the mean force; the task's sliding
+    surfaces use `SLIDING_SOLIMP`, which removes it, but a learned policy may still tap or bounce), which is not
+    a loss of contact; the filtered force is the mean the tool presses with.
     """
 
     def __init__(self, filter_s: float) -> None:
@@ -315,7 +317,7 @@ class WipeTask(Task):
         z0 = handles.table_top_z
         handles.world.add_geom(name=self.BOARD, type=_GEOM.mjGEOM_BOX, size=[*c.board_half],
                                pos=[*c.board_center, z0 + c.board_half[2]], rgba=[0.96, 0.96, 0.94, 1.0],
-                               friction=[0.3, 0.005, 0.0001])
+                               friction=[0.3, 0.005, 0.0001], solimp=[*SLIDING_SOLIMP])
         seg = self.length / c.segments
         rot = _yaw(self.angle)  # box x along the line
         for i, p in enumerate(self.ink_centers(z0)):
@@ -348,7 +350,8 @@ class WipeTask(Task):
             handles.tool_mount.add_geom(name=self.FELT_RIB.format(i), type=_GEOM.mjGEOM_CAPSULE, size=[r, hx - r, 0],
                                         pos=[0, y, c.eraser_height - r], quat=along_x, group=3,
                                         rgba=[0.2, 0.2, 0.22, 1.0], mass=0.0, density=0.0,
-                                        friction=[c.felt_friction, 0.005, 0.0001])
+                                        friction=[c.felt_friction, 0.005, 0.0001],
+                                        solimp=[*SLIDING_SOLIMP])
 
     # -- runtime --------------------------------------------------------------------------------------------
     def bind(self, scene: Scene) -> None:
@@ -533,7 +536,8 @@ class PushTask(Task):
         body.add_freejoint(name=self.BLOCK)
         h = c.block_half
         body.add_geom(name=self.BLOCK, type=_GEOM.mjGEOM_BOX, size=[h, h, h], rgba=[0.8, 0.3, 0.15, 1.0],
-                      mass=c.block_mass, friction=[c.block_friction, 0.005, 0.0001], priority=1)
+                      mass=c.block_mass, friction=[c.block_friction, 0.005, 0.0001], priority=1,
+                      solimp=[*SLIDING_SOLIMP])
 
     def _add_paddle(self, spec: mujoco.MjSpec, handles: SceneHandles) -> None:
         del spec

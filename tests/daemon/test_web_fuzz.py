@@ -1,8 +1,8 @@
 """Property-based fuzzing of the API from its own OpenAPI schema (schemathesis): no 5xx, answers as documented.
 
 Valid and invalid requests (positive and negative generation) go to every operation with the token;
-a recording may be started and stopped on the way. The two endpoints that never end (the event
-stream and the preview) are exercised by test_web_api.py instead.
+a recording may be started and stopped on the way. The endpoints that never end (the event stream,
+the preview and the live audio) are exercised by test_web_api.py and tests/deploy/test_live.py instead.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def web_schema(recorder: Recorder) -> Any:
     recorder.stop_recording()
     # The fuzzer sends wrong tokens too: a high limit keeps it from locking itself out.
     app = create_app(recorder, token=TOKEN, settings=WebSettings(auth_failures=1000), sim=True)
-    return schemathesis.openapi.from_asgi("/openapi.json", app).exclude(path_regex="^/api/(events|preview)$")
+    return schemathesis.openapi.from_asgi("/openapi.json", app).exclude(path_regex="^/api/(events|preview|audio/live)$")
 
 
 def _fuzzer(strategy: Any, label: str, calls: dict[str, int]) -> Any:

@@ -17,6 +17,7 @@ from polyumi.host.sim.assets import fr3_assets, fr3_xml
 from polyumi.host.sim.scene import (
     HOME_Q,
     MAX_WIDTH,
+    SLIDING_SOLIMP,
     TORQUE_LIMITS,
     Fixture,
     Scene,
@@ -160,6 +161,42 @@ def test_pressing_down_gives_an_upward_wrench_and_sliding_gives_slip() -> None:
     contacts = scene.ee_contacts()
     assert contacts and max(c.slip_speed for c in contacts) > 0.01
     assert m.nv == 9
+
+
+def _sliding_normal_force(solimp: Sequence[float]) -> np.ndarray:
+    """Per-step normal force (N) on a 1 kg slab (translation only) pressed onto a board with 5 N and driven
+    across it at 0.1 m/s (μ 0.6): the eraser's situation without the arm."""
+    spec = mujoco.MjSpec()
+    spec.option.timestep = 0.001
+    kw = {"friction": [0.6, 0.005, 0.0001], "solimp": [*solimp]}
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[1, 1, 0.006], pos=[0, 0, 0.006], **kw)
+    slab = spec.worldbody.add_body(pos=[0, 0, 0.03])
+    for axis in ([1, 0, 0], [0, 1, 0], [0, 0, 1]):
+        slab.add_joint(type=mujoco.mjtJoint.mjJNT_SLIDE, axis=axis)
+    slab.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.012, 0.004], pos=[0, 0, 0.004], mass=1.0, **kw)
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    wrench, forces = np.zeros(6), []
+    for i in range(2000):
+        mujoco.mj_step1(m, d)
+        d.qfrc_applied[:] = [0.0, 300.0 * ((0.1 if i > 800 else 0.0) - d.qvel[1]), -5.0]
+        mujoco.mj_step2(m, d)
+        if i > 1200:
+            total = 0.0
+            for k in range(d.ncon):
+                mujoco.mj_contactForce(m, d, k, wrench)
+                total += wrench[0]
+            forces.append(total)
+    return np.array(forces)
+
+
+def test_sliding_solimp_keeps_a_sliding_contact_closed() -> None:
+    """MuJoCo's default solimp lets a pressed, sliding contact hop (docs/sim.md, "Contact model")."""
+    chatter = _sliding_normal_force((0.9, 0.95, 0.001, 0.5, 2.0))
+    steady = _sliding_normal_force(SLIDING_SOLIMP)
+    assert (chatter < 1e-3).mean() > 0.05, "the default no longer chatters: revisit SLIDING_SOLIMP"
+    assert (steady < 1e-3).mean() == 0.0
+    assert steady.mean() == pytest.approx(14.8, rel=0.02) and steady.std() < 0.05 * steady.mean()
 
 
 def held_tool(spec: mujoco.MjSpec, handles: SceneHandles) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from types import SimpleNamespace
+from typing import cast
 
 import mujoco
 import numpy as np
@@ -12,7 +14,7 @@ from polyumi.host.deploy.types import SensorFrame, Sensors
 from polyumi.host.errors import SimError
 from polyumi.host.sim.audio import AudioParams, ContactAudio
 from polyumi.host.sim.render import CameraRenderer, TactileRenderer, _convex_hull, _hull_profile
-from polyumi.host.sim.scene import Scene, SceneHandles, build_scene
+from polyumi.host.sim.scene import ContactArrays, Scene, SceneHandles, build_scene
 from polyumi.host.sim.sensors import SimSensors
 
 from .test_scene import held_tool
@@ -169,6 +171,39 @@ def test_audio_rubs_while_sliding_under_load() -> None:
     freqs = np.fft.rfftfreq(sliding.size, 1 / 16000)
     in_band = spectrum[(freqs > 300) & (freqs < 3000)].sum()
     assert in_band / spectrum.sum() > 0.8, "friction noise should sit in the rubbing band"
+
+
+class _ChatteringContact:
+    """A stand-in scene whose one EE contact slides at 0.07 m/s while its normal force alternates 0 ↔ 2·10 N
+    every 2 steps (250 Hz): what MuJoCo's sliding chatter looked like (docs/sim.md)."""
+
+    def __init__(self) -> None:
+        self.model = SimpleNamespace(opt=SimpleNamespace(timestep=0.001))
+        self.step = 0
+
+    def ee_contact_arrays(self) -> ContactArrays:
+        self.step += 1
+        force = 20.0 if self.step % 4 < 2 else 0.0
+        z3 = np.zeros((1, 3))
+        return ContactArrays(np.zeros(1, dtype=int), np.zeros(1, dtype=int), z3, z3, np.array([force]),
+                             np.array([0.35 * force]), np.array([0.07]), z3)
+
+
+def test_audio_friction_envelope_smooths_solver_chatter() -> None:
+    def line_depth(smoothing: float) -> float:
+        fake = _ChatteringContact()
+        scene = cast(Scene, fake)
+        audio = ContactAudio(scene, seed=6, params=AudioParams(noise_floor=0.0, impact_gain=0.0,
+                                                               friction_smoothing_s=smoothing))
+        for _ in range(2000):
+            audio.on_step(scene)
+        power = np.square(audio.read()[3200:], dtype=np.float64)  # the rub envelope², times band noise²
+        spectrum = np.abs(np.fft.rfft(power))
+        freqs = np.fft.rfftfreq(power.size, 1 / 16000)
+        return float(spectrum[np.argmin(np.abs(freqs - 250.0))] / spectrum[0])
+
+    assert line_depth(0.0) > 0.3, "without smoothing the chatter modulates the rubbing noise (the test's premise)"
+    assert line_depth(AudioParams().friction_smoothing_s) < 0.08, "a 250 Hz buzz in the friction noise"
 
 
 def test_audio_stream_does_not_depend_on_how_it_is_read() -> None:
