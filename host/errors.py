@@ -78,6 +78,11 @@ class InferenceError(DeployError):
     """The inference server answered with an error, a malformed message or a wrong shape."""
 
 
+class TransientInferenceError(InferenceError):
+    """One request failed in a way the next may not (no reply within the deadline, a connection dropped and
+    reopened): the loop skips that chunk and keeps executing the plan it has; its watchdog holds, then stops."""
+
+
 class ServerUnavailable(InferenceError):
     """The inference server could not be reached within the client's reconnection budget."""
 

@@ -43,6 +43,9 @@ logger = logging.getLogger(__name__)
 __all__ = ["DeployOptions", "deploy_cmd", "run_deploy", "summarize"]
 
 EXIT_INTERRUPTED = 130
+# The FR3 "ready" posture of the twin (polyumi.host.sim.scene.HOME_Q; here so `--robot fr3` needs no mujoco): the
+# start of every episode on the real arm (`--home-q`).
+HOME_Q = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
 ROBOTS = ("sim", "fr3")
 POLICIES = ("scripted",)
 STORE_NAME = "rollouts.zarr"
@@ -72,6 +75,11 @@ class DeployOptions:
     gripper: str | None = None  # --robot fr3: the gripper daemon's base URL (tactile preview, live audio)
     gripper_token: str | None = None  # its API token (never recorded)
     server_timeout_s: float = 2.0
+    scene: str | None = None  # --robot fr3: the layout's name in the recordings [default: fr3-TASK]
+    safety_file: Path | None = None  # a TOML file of SafetyConfig fields
+    home_q: tuple[float, ...] | None = HOME_Q  # --robot fr3: the joint posture each episode starts from (None: none)
+    home_speed: float = 0.2  # × the FR3's joint velocity/acceleration/jerk limits for the homing move
+    yes: bool = False  # --robot fr3: start each episode without the operator's Enter
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
@@ -102,6 +110,12 @@ class DeployOptions:
         elif self.wrist_camera or self.gripper or self.gripper_token:
             raise DeployError("--wrist-camera/--gripper/--gripper-token are for --robot fr3 (the simulation renders "
                               "its own sensors)")
+        elif self.scene is not None:
+            raise DeployError("--scene names a real arm's layout: in simulation it is ROBOT-TASK-seedSEED")
+        if self.home_q is not None and (len(self.home_q) != 7 or not all(math.isfinite(q) for q in self.home_q)):
+            raise DeployError(f"--home-q: expected 7 joint angles (rad), got {self.home_q}")
+        if not 0 < self.home_speed <= 1:
+            raise DeployError(f"--home-speed: expected in (0, 1], got {self.home_speed}")
         if self.episodes < 1:
             raise DeployError(f"--episodes: expected >= 1, got {self.episodes}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -197,10 +211,12 @@ class _Episode:
     task: Any  # a polyumi.host.sim.tasks.Task in simulation, None on the real arm
     start_pose: Any
     expert: Policy | None
+    ee_points: Any = None  # (N, 3) the end effector's and tool's corners from the scene (sim), added to safety
 
 
 @contextmanager
 def _sim_episode(opts: DeployOptions, seed: int) -> Iterator[_Episode]:
+    from polyumi.host.deploy.safety import ee_points_from_scene
     from polyumi.host.sim.audio import ContactAudio
     from polyumi.host.sim.robot import SimArm
     from polyumi.host.sim.scene import build_scene
@@ -210,12 +226,13 @@ def _sim_episode(opts: DeployOptions, seed: int) -> Iterator[_Episode]:
     task = make_task(opts.task, seed)
     scene = build_scene(fixtures=task.fixtures())
     task.bind(scene)
+    points = ee_points_from_scene(scene)  # the held tool's corners too: the table limit guards them
     audio = ContactAudio(scene, seed=seed)
     arm = SimArm(scene, on_step=[audio.on_step, task.on_step], realtime=opts.realtime)
     sensors = SimSensors(scene, audio)
     try:
         yield _Episode(arm=arm, gripper=arm.gripper, sensors=sensors, task=task, start_pose=task.start_pose(scene),
-                       expert=task.expert() if opts.policy == "scripted" else None)
+                       expert=task.expert() if opts.policy == "scripted" else None, ee_points=points)
     finally:
         sensors.close()
         arm.close()
@@ -231,6 +248,7 @@ class _RealRig:
 
         if opts.robot_ip is None:
             raise DeployError("--robot fr3 needs --robot-ip IP")
+        self.opts = opts
         self.sensors: Any = None
         if not opts.blind:  # first: a wrong token or an unplugged camera fails before the arm is touched
             from polyumi.host.deploy.live import LiveSensors
@@ -255,8 +273,17 @@ class _RealRig:
             raise
 
     @contextmanager
-    def episode(self) -> Iterator[_Episode]:
+    def episode(self, index: int, confirm: Callable[[str], None] | None) -> Iterator[_Episode]:
         self.arm.reset()
+        if self.opts.home_q is not None:
+            if confirm is not None:
+                confirm(f"episode {index + 1}/{self.opts.episodes}: the arm moves to the home posture, then the "
+                        f"policy runs; press Enter to start episode {index + 1}")
+            logger.info("homing to q = %s at %.0f %% speed", [round(q, 3) for q in self.opts.home_q],
+                        self.opts.home_speed * 100)
+            self.arm.home(self.opts.home_q, self.opts.home_speed)
+        elif confirm is not None:
+            confirm(f"press Enter to start episode {index + 1}/{self.opts.episodes}")
         self.sensors.read()  # drop the audio gathered between episodes
         yield _Episode(arm=self.arm, gripper=self.hand, sensors=self.sensors, task=None, start_pose=None,
                        expert=None)
@@ -269,6 +296,38 @@ class _RealRig:
                 self.arm.close()
             finally:
                 self.sensors.close()
+
+
+def load_safety(path: Path | None) -> Any:
+    """The SafetyConfig: the defaults, or the fields of a TOML file (top level or a [safety] table; unknown keys
+    are refused with a suggestion)."""
+    import tomllib
+
+    from polyumi.host.deploy.safety import SafetyConfig
+
+    if path is None:
+        return SafetyConfig()
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise DeployError(f"--safety {path}: {exc}") from exc
+    table = data.get("safety", data) if isinstance(data.get("safety"), dict) or "safety" not in data else data
+    return SafetyConfig.from_mapping(dict(table), source=f"--safety {path}")
+
+
+def validate(opts: DeployOptions) -> Any:
+    """Everything that can be checked before a store is opened or a robot touched: the task (simulation), the
+    server URL, the safety file. Returns the SafetyConfig."""
+    safety = load_safety(opts.safety_file)
+    if opts.robot == "sim":
+        from polyumi.host.sim.tasks import make_task
+
+        make_task(opts.task, opts.seed)  # DeployError listing the tasks
+    if opts.server is not None:
+        from polyumi.host.deploy.client import parse_url
+
+        parse_url(opts.server)
+    return safety
 
 
 def _shared_source(opts: DeployOptions, stack: ExitStack) -> tuple[Any, dict[str, Any]]:
@@ -297,81 +356,132 @@ def _shared_source(opts: DeployOptions, stack: ExitStack) -> tuple[Any, dict[str
     return None, {}
 
 
-def run_deploy(opts: DeployOptions, on_status: Callable[[int, LoopStatus], None] | None = None) -> dict[str, Any]:
+def run_deploy(opts: DeployOptions, on_status: Callable[[int, LoopStatus], None] | None = None, *,
+               confirm: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run every episode; the JSON-able summary (also saved as OUT/deploy.json). Ctrl-C stops the current episode
-    cleanly and skips the rest (`summary["interrupted"]`)."""
-    from polyumi.host.deploy.client import InProcessSource
-    from polyumi.host.deploy.loop import DeployConfig, run_episode
-    from polyumi.host.deploy.record import RolloutRecorder, software_version
-    from polyumi.host.deploy.safety import SafetyConfig
-    from polyumi.host.deploy.types import StopReason
+    cleanly and skips the rest (`summary["interrupted"]`). `confirm(message)` (the command: wait for Enter) is
+    called on the real arm before each episode's homing move; None starts at once.
 
-    safety = SafetyConfig()
+    The options, the task, the server URL and the safety file are checked before anything is created; a store
+    that got no episode (an error before the first one) is removed again."""
+    from polyumi.host.deploy.record import software_version
+
+    safety = validate(opts)
     executor = _LatencyLog()
     results: list[dict[str, Any]] = []
     interrupted = False
     wall0 = time.monotonic()
     settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()
                                 if k != "gripper_token"}  # a secret: never in deploy.json
-    with ExitStack() as stack:
-        writer = None
-        if opts.out is not None:
-            from polyumi.learning.store import EpisodeStoreWriter
-
-            opts.out.mkdir(parents=True, exist_ok=True)
-            writer = stack.enter_context(EpisodeStoreWriter(opts.out / STORE_NAME))
-        shared, source_info = _shared_source(opts, stack)
-        rig = None
-        if opts.robot == "fr3":
-            rig = _RealRig(opts)
-            stack.callback(rig.close)
-        for i in range(opts.episodes):
-            seed = opts.seed + i
-            cm = _sim_episode(opts, seed) if rig is None else rig.episode()
-            try:
-                with cm as ep:
-                    source = shared
-                    if source is None:
-                        if ep.expert is None:
-                            raise DeployError("--policy scripted: the task has no expert")
-                        source = InProcessSource(ep.expert)
-                    duration = opts.duration_s or (ep.task.duration_s if ep.task is not None else None)
-                    if duration is None:
-                        raise DeployError("--robot fr3: give the episode length with --duration SECONDS")
-                    recorder = None
-                    if writer is not None:
-                        recorder = RolloutRecorder(writer, opts.task, scene=f"{opts.robot}-{opts.task}", provenance={
-                            "robot": opts.robot, "robot_ip": opts.robot_ip, "policy": opts.policy_kind,
-                            "seed": seed, "episode_index": i, "realtime": opts.realtime,
-                            "injected_latency_s": opts.latency_s, "blind": opts.blind,
-                            "wrist_camera": opts.wrist_camera, "gripper": opts.gripper, **source_info})
-                    cfg = DeployConfig(duration_s=duration, latency_s=opts.latency_s,
-                                       blocking=opts.robot == "sim" and not opts.realtime, seed=seed)
-                    status = _for_episode(on_status, i)
-                    try:
-                        result = run_episode(ep.arm, ep.gripper, ep.sensors, source, executor, safety, task=ep.task,
-                                             recorder=recorder, on_status=status, config=cfg,
-                                             start_pose=ep.start_pose)
-                    finally:
-                        if shared is None:
-                            source.close()
-            except KeyboardInterrupt:  # Ctrl-C while building the scene or writing the recording
-                interrupted = True
-                logger.warning("interrupted (Ctrl-C) outside an episode's loop: stopping")
-                break
-            results.append(_episode_summary(result, seed))
-            logger.info("episode %d/%d: %s", i + 1, opts.episodes, _one_line(results[-1]))
-            if result.stop_reason is StopReason.INTERRUPTED:
-                interrupted = True
-                break
+    created_out = opts.out is not None and not opts.out.exists()
+    shared_timing: dict[str, Any] | None = None
+    try:
+        with ExitStack() as stack:
+            interrupted, shared_timing = _episodes(opts, stack, safety, executor, results, settings, on_status,
+                                                   confirm)
+    finally:
+        if opts.out is not None and not any(r.get("episode_id") for r in results):
+            _remove_empty(opts.out, created_out)
     summary = {"task": opts.task, "robot": opts.robot, "policy": opts.policy_kind, **summarize(results,
                executor.latencies), "interrupted": interrupted, "wall_s": round(time.monotonic() - wall0, 2),
-               "store": str(opts.out / STORE_NAME) if opts.out is not None else None, "episodes_detail": results}
-    if opts.out is not None:
-        saved = {**summary, "settings": settings, "safety": _jsonable_config(safety), "software": software_version(),
+               "store": str(opts.out / STORE_NAME) if opts.out is not None and (opts.out / STORE_NAME).exists()
+               else None,
+               "source_timing": shared_timing, "episodes_detail": results}
+    source_info = settings.pop("source_info", {})
+    if opts.out is not None and opts.out.exists():
+        saved = {**summary, "settings": settings, "safety": safety.as_dict(), "software": software_version(),
                  "source": source_info}
         (opts.out / SUMMARY_NAME).write_text(json.dumps(saved, indent=2, default=str) + "\n", encoding="utf-8")
     return summary
+
+
+def _remove_empty(out: Path, created: bool) -> None:
+    """Remove the store when no episode was written (and OUT when this command created it and it is empty)."""
+    import shutil
+
+    store = out / STORE_NAME
+    if store.exists():
+        shutil.rmtree(store)
+        logger.info("no episode was recorded: removed %s", store)
+    if created and out.exists() and not any(out.iterdir()):
+        out.rmdir()
+
+
+def _timing(source: Any) -> dict[str, Any] | None:
+    """The source's own timings (policy inference, round trips), when it keeps them."""
+    stats = getattr(source, "timing_stats", None)
+    return dict(stats()) if callable(stats) else None
+
+
+def _episodes(opts: DeployOptions, stack: ExitStack, safety: Any, executor: _LatencyLog,
+              results: list[dict[str, Any]], settings: dict[str, Any],
+              on_status: Callable[[int, LoopStatus], None] | None,
+              confirm: Callable[[str], None] | None) -> tuple[bool, dict[str, Any] | None]:
+    """The episodes (results appended as they end); (interrupted, the shared source's timings)."""
+    from polyumi.host.deploy.client import InProcessSource
+    from polyumi.host.deploy.loop import DeployConfig, run_episode
+    from polyumi.host.deploy.record import RolloutRecorder
+    from polyumi.host.deploy.types import StopReason
+
+    interrupted = False
+    writer = None
+    if opts.out is not None:
+        from polyumi.learning.store import EpisodeStoreWriter
+
+        opts.out.mkdir(parents=True, exist_ok=True)
+        writer = stack.enter_context(EpisodeStoreWriter(opts.out / STORE_NAME))
+    shared, source_info = _shared_source(opts, stack)
+    settings["source_info"] = source_info
+    rig = None
+    if opts.robot == "fr3":
+        rig = _RealRig(opts)
+        stack.callback(rig.close)
+    for i in range(opts.episodes):
+        seed = opts.seed + i
+        cm = _sim_episode(opts, seed) if rig is None else rig.episode(i, confirm)
+        try:
+            with cm as ep:
+                source = shared
+                if source is None:
+                    if ep.expert is None:
+                        raise DeployError("--policy scripted: the task has no expert")
+                    source = InProcessSource(ep.expert)
+                duration = opts.duration_s or (ep.task.duration_s if ep.task is not None else None)
+                if duration is None:
+                    raise DeployError("--robot fr3: give the episode length with --duration SECONDS")
+                recorder = None
+                if writer is not None:
+                    scene = (f"{opts.robot}-{opts.task}-seed{seed}" if rig is None  # the layout
+                             else opts.scene or f"{opts.robot}-{opts.task}")
+                    recorder = RolloutRecorder(writer, opts.task, scene=scene, provenance={
+                        "robot": opts.robot, "robot_ip": opts.robot_ip, "policy": opts.policy_kind,
+                        "seed": seed, "episode_index": i, "realtime": opts.realtime,
+                        "injected_latency_s": opts.latency_s, "blind": opts.blind,
+                        "wrist_camera": opts.wrist_camera, "gripper": opts.gripper, **source_info})
+                cfg = DeployConfig(duration_s=duration, latency_s=opts.latency_s,
+                                   blocking=opts.robot == "sim" and not opts.realtime, seed=seed)
+                status = _for_episode(on_status, i)
+                ep_safety = safety if ep.ee_points is None else safety.with_points(ep.ee_points)
+                try:
+                    result = run_episode(ep.arm, ep.gripper, ep.sensors, source, executor, ep_safety,
+                                         task=ep.task, recorder=recorder, on_status=status, config=cfg,
+                                         start_pose=ep.start_pose)
+                finally:
+                    timing = _timing(source) if shared is None else None
+                    if shared is None:
+                        source.close()
+        except KeyboardInterrupt:  # Ctrl-C while building the scene or writing the recording
+            interrupted = True
+            logger.warning("interrupted (Ctrl-C) outside an episode's loop: stopping")
+            break
+        results.append(_episode_summary(result, seed))
+        if timing is not None:
+            results[-1]["source_timing"] = timing
+        logger.info("episode %d/%d: %s", i + 1, opts.episodes, _one_line(results[-1]))
+        if result.stop_reason is StopReason.INTERRUPTED:
+            interrupted = True
+            break
+    return interrupted, _timing(shared) if shared is not None else None
 
 
 def _for_episode(on_status: Callable[[int, LoopStatus], None] | None,
@@ -469,6 +579,15 @@ def deploy_cmd(
                                              help="The daemon's API token (`polyumi daemon token`)."),
     robot_rt: bool = typer.Option(True, "--rt/--no-rt", help="libfranka real-time scheduling (--no-rt: "
                                   "franky-sim or a desk test without a PREEMPT_RT kernel)."),
+    scene: str | None = typer.Option(None, "--scene", help="--robot fr3: the layout's name in the recordings (a "
+                                     "new one per table/board arrangement; training splits by it) [default: "
+                                     "fr3-TASK]. In simulation it is ROBOT-TASK-seedSEED."),
+    safety_file: Path | None = typer.Option(None, "--safety", metavar="FILE.toml", help="Safety limits: "
+                                            "SafetyConfig fields (docs/deploy.md), top level or a [safety] table."),
+    home_q: str | None = typer.Option(None, "--home-q", metavar="Q1,...,Q7", help="--robot fr3: the joint "
+                                      "posture (rad) each episode starts from [default: the twin's HOME_Q]."),
+    no_home: bool = typer.Option(False, "--no-home", help="--robot fr3: start where the arm is (no homing move)."),
+    yes: bool = typer.Option(False, "--yes", "-y", help="--robot fr3: no 'press Enter' before each episode."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No live status line."),
 ) -> None:
     """Run a policy on the simulated or the real FR3, record every rollout and score the simulated tasks.
@@ -491,18 +610,20 @@ def deploy_cmd(
                              robot_ip=robot_ip, episodes=episodes, out=None if no_record else out, seed=seed,
                              realtime=realtime, duration_s=duration, latency_s=latency_ms / 1e3, device=device,
                              blind=blind, robot_rt=robot_rt, wrist_camera=wrist_camera, gripper=gripper,
-                             gripper_token=gripper_token)
+                             gripper_token=gripper_token, scene=scene, safety_file=safety_file,
+                             home_q=None if no_home else _parse_q(home_q), yes=yes)
     except DeployError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         raise typer.Exit(code=2) from exc
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _sigterm) if main else None  # `kill` stops the arm as Ctrl-C does
     try:
+        confirm = None if (opts.yes or opts.robot != "fr3") else _wait_for_enter
         if quiet:
-            summary = run_deploy(opts)
+            summary = run_deploy(opts, confirm=confirm)
         else:
             with _StatusLine(episodes) as line:
-                summary = run_deploy(opts, on_status=line.update)
+                summary = run_deploy(opts, on_status=line.update, confirm=confirm)
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)
         raise typer.Exit(code=EXIT_INTERRUPTED) from None
@@ -519,6 +640,21 @@ def deploy_cmd(
         raise typer.Exit(code=EXIT_INTERRUPTED)
     if any(r["stop_reason"] in ("inference", "robot_error") for r in summary["episodes_detail"]):
         raise typer.Exit(code=1)
+
+
+def _parse_q(text: str | None) -> tuple[float, ...]:
+    if text is None:
+        return HOME_Q
+    try:
+        return tuple(float(v) for v in text.replace(" ", "").split(","))
+    except ValueError as exc:
+        raise DeployError(f"--home-q: expected 7 comma-separated angles (rad), got {text!r}") from exc
+
+
+def _wait_for_enter(message: str) -> None:
+    """The operator's go: the message on stderr, then Enter (Ctrl-C: stop)."""
+    typer.echo(message, err=True)
+    input()
 
 
 def _sigterm(signum: int, frame: FrameType | None) -> None:

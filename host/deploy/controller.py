@@ -5,7 +5,9 @@
 
 * e = [p_d − p, log(R_d Rᵀ)] is the pose error in the base frame, clipped per axis (as franky / SERL do) so a
   far target or a blocked contact bounds the commanded wrench instead of winding up a spring;
-* D = 2ζ√K per axis (libfranka's, franky's and SERL's convention: critical for a unit apparent mass);
+* D = 2ζ√K per axis (libfranka's, franky's and SERL's convention, critical for a unit apparent mass), a
+  constant vector so franky's tracker runs the same law; the FR3's translational apparent mass at home is
+  5.6–14 kg, so translation uses ζ = 2 (effective 0.53–0.85 at home), rotation ζ = 1 (docs/controller.md);
 * N = I − Jᵀ Λ J M⁻¹ with Λ = (J M⁻¹ Jᵀ)⁻¹ is the dynamically consistent nullspace projector, so the posture
   task (the redundant 7th degree of freedom) cannot disturb the TCP;
 * the output EXCLUDES gravity: the FR3's firmware (and `polyumi.host.sim.robot.SimArm`) adds it, exactly like
@@ -63,16 +65,19 @@ def _vec(value: npt.ArrayLike, n: int, name: str) -> FloatArray:
 class ImpedanceGains:
     """Stiffness, damping, clips and limits of `CartesianImpedance`; scalars broadcast to every axis/joint.
 
-    The defaults are SERL's compliant contact-rich impedance (2000 N/m, 150 Nm/rad, D = 2√K: 89 Ns/m, 24 Nms/rad,
-    a 1 cm translational clip): in the MuJoCo twin (with the FR3's joint friction) the TCP tracks 10 Hz
-    waypoints at ≤ 0.16 m/s within ~5 mm RMS and settles after a 5 cm step within 0.7 s (docs/controller.md has
-    the measured bounds the tests enforce). The clips cap the spring at 20 N / 15 Nm whatever the target does:
-    a target 5 mm into a surface presses with ~10 N, one 5 cm into it still only with 20 N.
+    The defaults are SERL's compliant contact-rich stiffness (2000 N/m, 150 Nm/rad, a 1 cm translational clip).
+    Damping is D = 2ζ√K per axis, a constant vector (what franky's tracker takes). That is critical only for a
+    unit apparent mass; the FR3's translational apparent mass at home is Λ = 14.1 / 5.6 / 7.6 kg (x / y / z), so
+    the translational ratio is 2 (D = 179 Ns/m, effective ζ = 2/√Λ ≈ 0.53 / 0.85 / 0.73) and the rotational
+    one 1 (D = 24.5 Nms/rad; Λ = 0.31 / 0.94 / 0.07 kg·m², effective ζ ≥ 1). docs/controller.md has the
+    measured step and tracking bounds the tests enforce. The clips cap the spring at 20 N / 15 Nm whatever the
+    target does: a target 5 mm into a surface presses with ~10 N, one 5 cm into it still only with 20 N.
     """
 
     translational_stiffness: GainVector = field(default_factory=lambda: np.full(3, 2000.0))  # (3,) N/m
     rotational_stiffness: GainVector = field(default_factory=lambda: np.full(3, 150.0))  # (3,) Nm/rad
-    damping_ratio: float = 1.0  # D = 2·ζ·√K per axis; 1 = critical for a unit apparent mass (franky, SERL)
+    damping_ratio: float = 2.0  # translational ζ: D = 2·ζ·√K per axis (critical for a unit apparent mass)
+    rotational_damping_ratio: float = 1.0  # rotational ζ, same law
     nullspace_stiffness: GainVector = field(default_factory=lambda: np.full(7, 10.0))  # (7,) Nm/rad
     nullspace_damping: GainVector = field(default_factory=lambda: np.full(7, 2.0))  # (7,) Nms/rad
     translational_clip: GainVector = field(default_factory=lambda: np.full(3, 0.01))  # (3,) m, per axis
@@ -85,8 +90,10 @@ class ImpedanceGains:
                         ("nullspace_damping", 7), ("translational_clip", 3), ("rotational_clip", 3),
                         ("torque_limits", 7)):
             object.__setattr__(self, name, _vec(getattr(self, name), n, name))
-        if not (math.isfinite(self.damping_ratio) and self.damping_ratio >= 0):
-            raise DeployError(f"ImpedanceGains.damping_ratio: expected >= 0, got {self.damping_ratio}")
+        for name in ("damping_ratio", "rotational_damping_ratio"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise DeployError(f"ImpedanceGains.{name}: expected a number >= 0, got {value!r}")
         if not (math.isfinite(self.max_torque_rate) and self.max_torque_rate > 0):
             raise DeployError(f"ImpedanceGains.max_torque_rate: expected > 0 Nm/s, got {self.max_torque_rate}")
         if np.any(self.error_clip <= 0):
@@ -99,8 +106,10 @@ class ImpedanceGains:
 
     @property
     def damping(self) -> FloatArray:
-        """The (6,) Cartesian damping 2ζ√K (Ns/m, Nms/rad), the vector franky's tracker takes."""
-        return 2.0 * self.damping_ratio * np.sqrt(self.stiffness)
+        """The (6,) Cartesian damping 2ζ√K (Ns/m, Nms/rad; ζ = damping_ratio for x, y, z and
+        rotational_damping_ratio for rx, ry, rz), the vector franky's tracker takes."""
+        zeta = np.repeat([self.damping_ratio, self.rotational_damping_ratio], 3)
+        return 2.0 * zeta * np.sqrt(self.stiffness)
 
     @property
     def error_clip(self) -> FloatArray:

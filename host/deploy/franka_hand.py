@@ -199,11 +199,16 @@ class FrankaHand:
                      "done" if ok else "failed", time.monotonic() - start, self._width)
 
     def close(self) -> None:
-        """End the worker (a command in flight completes on the hand); idempotent."""
+        """End the worker (a command in flight completes on the hand) and drop the connection; idempotent.
+
+        The connection is released here, not whenever the object is garbage-collected: franky-sim's hand
+        server serves one client at a time, so a lingering connection blocks the next `FrankaHand`."""
         with self._cond:
             self._closed = True
             self._cond.notify()
         self._thread.join(2.0 + self.poll_s)
+        if not self._thread.is_alive():
+            self._gripper = None  # the last reference: libfranka closes the socket
 
     def __enter__(self) -> FrankaHand:
         return self

@@ -8,6 +8,12 @@ monotonic clock (`interpolate.TrajectorySampler`: linear + slerp, held at its en
 the current command and speed-limited by `interpolate.limit_speed`, as in `SimArm`) and hands the tracker that
 pose plus the segment's twist as feed-forward (so the damping acts on the tracking error, not on the motion).
 
+Safety monitor: the `StateMonitor` given to `wait_until` becomes the arm's current monitor, and the feeder thread
+runs it on every state sample (1 kHz), also while the 10 Hz loop is busy outside `wait_until` (reading sensors,
+planning, recording). On a stop reason the feeder holds the measured pose in that same tick and records the
+reason; the next `wait_until`, `set_trajectory` or `hold` stops the arm and raises `SafetyStop` (sticky until
+`reset()`). `home(q)` moves the joints to a start posture with a blocking franky `JointMotion` between episodes.
+
 Errors: a libfranka reflex (a collision, a joint limit, a torque discontinuity) or a lost connection ends the
 tracker's motion; the feeder thread notices (`tick()` returns None), collects libfranka's exception and marks
 the arm failed. The next `wait_until`, `set_trajectory` or `hold` then stops the arm with
@@ -25,7 +31,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -40,8 +46,8 @@ from polyumi.host.errors import RobotError, SafetyStop
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["COLLISION_FORCE_N", "COLLISION_TORQUE_NM", "FR3_JOINT_LOWER", "FR3_JOINT_UPPER", "FrankyArm",
-           "TrackerGains", "tracker_gains"]
+__all__ = ["COLLISION_FORCE_N", "COLLISION_TORQUE_NM", "FR3_JOINT_LOWER", "FR3_JOINT_UPPER", "HOME_SETTLE_S",
+           "HOME_TOLERANCE_RAD", "FrankyArm", "TrackerGains", "tracker_gains"]
 
 # FR3 joint limits (Franka's FR3 datasheet, rad); franky's soft joint-limit repulsion uses them too.
 FR3_JOINT_LOWER = np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159])
@@ -54,6 +60,8 @@ COLLISION_FORCE_N = 80.0
 FCI_CYCLE_S = 0.001  # libfranka's control period: franky's max_delta_tau is per cycle
 _POLL_S = 0.002  # wait_until polls state, `until` and failures at this period (< the protocol's 10 ms)
 _JOIN_S = 3.0  # how long stop() waits for the torque-stop motion (its own cap is 2 s) and the thread
+HOME_TOLERANCE_RAD = 0.005  # home(): every joint within this of the target once the motion has settled
+HOME_SETTLE_S = 1.0  # home(): how long the joints may take to settle after franky's motion finished
 
 
 @dataclass(frozen=True)
@@ -86,14 +94,15 @@ def _vec(value: npt.ArrayLike, n: int) -> np.ndarray:
 def tracker_gains(gains: ImpedanceGains) -> TrackerGains:
     """Map our controller's gains onto franky's tracker: the same law, so the sim-tuned gains carry over.
 
-    Damping: both use D = 2ζ·sqrt(K) per axis; ζ = 1 leaves damping unset so franky tracks the critical value
-    against its smoothed stiffness. The torque-rate limit in Nm/s becomes Nm per 1 ms FCI cycle. The torque
-    limits are the FR3 firmware's own and are not sent.
+    Damping: both use D = 2ζ·sqrt(K) per axis (translational and rotational ζ); ζ = 1 for both leaves damping
+    unset so franky tracks the critical value against its smoothed stiffness, otherwise the (6,) vector
+    `gains.damping` is sent. The torque-rate limit in Nm/s becomes Nm per 1 ms FCI cycle. The torque limits
+    are the FR3 firmware's own and are not sent.
     """
-    zeta = float(gains.damping_ratio)
+    unit = float(gains.damping_ratio) == 1.0 and float(gains.rotational_damping_ratio) == 1.0
     return TrackerGains(
         stiffness=np.array(gains.stiffness, dtype=np.float64),
-        damping=None if zeta == 1.0 else np.array(gains.damping, dtype=np.float64),
+        damping=None if unit else np.array(gains.damping, dtype=np.float64),
         translational_error_clip=_vec(gains.translational_clip, 3),
         rotational_error_clip=_vec(gains.rotational_clip, 3),
         max_delta_tau=float(gains.max_torque_rate) * FCI_CYCLE_S,
@@ -124,6 +133,10 @@ class FrankyArm:
     `stop()` trajectories are ignored until `reset()` (which starts a new tracker on the next command, so one
     arm serves many episodes). A libfranka error is sticky: `recover()` runs the automatic error recovery.
     Use as a context manager or call `close()`.
+
+    The state monitor runs in the feeder thread on every sample (see `wait_until` and `set_monitor`); a stop
+    reason holds the arm at once and makes the next `wait_until`/`set_trajectory`/`hold` raise `SafetyStop`.
+    `home(q)` is a blocking joint move between episodes (the tracker restarts on the next command).
 
     `realtime=False` runs libfranka without real-time scheduling: for franky-sim and a desk test only; the real
     arm needs a PREEMPT_RT kernel (docs/fr3.md). `posture_q` is the nullspace posture (default: the joints at
@@ -168,6 +181,9 @@ class FrankyArm:
         self._halt = threading.Event()
         self._error: str | None = None  # set once libfranka ended the tracker; sticky until recover()
         self._stopped: StopReason | None = None
+        self._monitor: StateMonitor | None = None  # run by the feeder on every sample (set_monitor/wait_until)
+        self._state: ArmState | None = None  # the feeder's newest sample as an ArmState (when it had a monitor)
+        self._trip: tuple[StopReason, str] | None = None  # the monitor's stop, set by the feeder; until reset()
         self.ticks = 0  # reference updates sent, over all tracker sessions
         self._robot: Any = self._connect(realtime, collision_torque_nm, collision_force_n, recover)
         try:
@@ -246,6 +262,13 @@ class FrankyArm:
             self.stop(StopReason.ROBOT_ERROR)
             raise RobotError(message)
 
+    def _raise_if_tripped(self) -> None:
+        trip = self._trip
+        if trip is not None:
+            reason, detail = trip
+            self.stop(reason)
+            raise SafetyStop(reason.value, detail)
+
     def _running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
@@ -273,6 +296,7 @@ class FrankyArm:
             self._command = pose
             self._sampler = None
             self._raw = None
+            self._state = None
         self._tracker = tracker
         self._halt.clear()
         self._thread = threading.Thread(target=self._feed, args=(tracker,), name="franky-feeder", daemon=True)
@@ -280,7 +304,10 @@ class FrankyArm:
         logger.info("FR3 impedance tracker started at %s", np.round(pose[:3, 3], 4).tolist())
 
     def _feed(self, tracker: Any) -> None:
-        """One reference update per tick until halted, or until libfranka ends the motion (reflex, network)."""
+        """One reference update per tick until halted, or until libfranka ends the motion (reflex, network).
+
+        Each tick: the newest state → the current monitor (a stop reason holds the measured pose in this same
+        tick) → the trajectory sampled at now → the tracker's target."""
         f = self._franky
         pose, twist = np.eye(4), np.zeros(6)
         try:
@@ -289,8 +316,14 @@ class FrankyArm:
                     break
                 now = time.monotonic()
                 raw = self._robot.state
+                monitor = self._monitor if self._trip is None else None
+                state = self._convert(now, raw) if monitor is not None else None
                 with self._lock:
                     self._raw = (now, raw)
+                    self._state = state
+                if monitor is not None and state is not None:
+                    self._check(monitor, state)
+                with self._lock:
                     sampler = self._sampler
                     if sampler is None:
                         pose[:] = self._command
@@ -310,6 +343,24 @@ class FrankyArm:
         except Exception as exc:  # a bug here must not leave the arm silently unfed
             logger.exception("FR3 feeder thread crashed")
             self._fail(f"the feeder thread crashed: {_text(exc)}")
+
+    def _check(self, monitor: StateMonitor, state: ArmState) -> None:
+        """Run the monitor on `state`; on a stop reason hold the measured pose now and record the trip."""
+        try:
+            reason = monitor(state)
+        except Exception as exc:  # a broken monitor is no monitor: stop rather than run unchecked
+            logger.exception("FR3: the state monitor raised")
+            reason, why = StopReason.ROBOT_ERROR, f"the state monitor raised {_text(exc)}"
+        else:
+            if reason is None:
+                return
+            why = "monitor stopped the FR3"
+        detail = f"{why} at t={state.t:.3f} s (TCP at {np.round(state.tcp_pose[:3, 3], 4).tolist()} m)"
+        with self._lock:  # one critical section: set_trajectory checks the trip under this lock
+            self._sampler = None
+            self._command = state.tcp_pose.copy()
+            self._trip = (reason, detail)
+        logger.warning("FR3: safety monitor: %s; holding the measured pose", reason.value)
 
     def _join_message(self) -> str:
         """Why libfranka ended the motion: the exception join_motion re-raises, else the motion errors."""
@@ -357,6 +408,9 @@ class FrankyArm:
         self._check_open()
         with self._lock:
             raw = self._raw if self._running() else None
+            cached = self._state
+        if raw is not None and cached is not None and cached.t == raw[0]:
+            return cached
         with self._vendor("reading the robot state"):
             if raw is None:
                 raw = (time.monotonic(), self._robot.state)
@@ -364,9 +418,11 @@ class FrankyArm:
 
     def set_trajectory(self, trajectory: Trajectory) -> None:
         """Track `trajectory` from the next reference update, started at the current command and speed-limited
-        (starts the tracker if needed); ignored with a warning after stop() until reset()."""
+        (starts the tracker if needed); ignored with a warning after stop() until reset(). Raises SafetyStop
+        after the monitor tripped (RobotError after a libfranka error)."""
         self._check_open()
         self._raise_if_failed()
+        self._raise_if_tripped()
         if self._stopped is not None:
             logger.warning("FR3: trajectory ignored, the arm is stopped (%s); reset() first", self._stopped.value)
             return
@@ -376,37 +432,65 @@ class FrankyArm:
         limited = limit_speed(trajectory, start, self.now(), max_linear=self.max_linear, max_angular=self.max_angular)
         sampler = TrajectorySampler(limited)
         with self._lock:
-            self._sampler = sampler
+            if self._trip is None:  # the feeder may have tripped meanwhile: its hold wins
+                self._sampler = sampler
+        self._raise_if_tripped()
 
     def hold(self) -> None:
-        """Track the measured TCP pose (starting the tracker if needed; nothing to do while stopped)."""
+        """Track the measured TCP pose (starting the tracker if needed; nothing to do while stopped). Raises
+        SafetyStop after the monitor tripped."""
         self._check_open()
         self._raise_if_failed()
+        self._raise_if_tripped()
         if self._stopped is not None:
             return
         self._ensure_running()
-        pose = self.state().tcp_pose
+        pose = self.state().tcp_pose.copy()  # the feeder writes into _command
         with self._lock:
             self._sampler = None
             self._command = pose
 
+    def set_monitor(self, monitor: StateMonitor | None) -> None:
+        """Make `monitor` the current state monitor (None: none). The feeder thread calls it with every state
+        sample while the tracker runs, from its own thread (so it must be cheap, ~1 ms budget, and only read
+        or append shared data); `wait_until` calls it itself while no tracker runs. `reset()` clears it."""
+        self._monitor = monitor
+
+    @property
+    def monitor(self) -> StateMonitor | None:
+        """The current state monitor."""
+        return self._monitor
+
+    @property
+    def tripped(self) -> StopReason | None:
+        """The monitor's stop reason once it tripped (until reset()), else None."""
+        return None if self._trip is None else self._trip[0]
+
     def wait_until(self, t: float, *, monitor: StateMonitor | None = None,
                    until: Callable[[], bool] | None = None) -> None:
-        """Sleep until the clock reaches `t` while the tracker runs, checking `until`, the monitor and libfranka
-        errors every 2 ms; the monitor sees each new state sample of the feeder thread once."""
+        """Sleep until the clock reaches `t` while the tracker runs, checking `until`, the monitor's verdict and
+        libfranka errors every 2 ms.
+
+        `monitor` becomes the current monitor (`set_monitor`) and stays so after this returns: the feeder
+        thread runs it on every state sample (each sample once), also between calls, so the arm is watched
+        while the loop reads sensors or plans. `monitor=None` keeps the current one. When it trips, the feeder
+        holds the measured pose at once; this (or the next `set_trajectory`/`hold`) then stops the arm and
+        raises SafetyStop, sticky until `reset()`.
+        """
         self._check_open()
+        if monitor is not None:
+            self._monitor = monitor
         last_t: float | None = None
         while True:
             self._raise_if_failed()
-            if monitor is not None:
+            self._raise_if_tripped()
+            current = self._monitor
+            if current is not None and not self._running():  # no feeder to run it: check here
                 state = self.state()
                 if state.t != last_t:
                     last_t = state.t
-                    reason = monitor(state)
-                    if reason is not None:
-                        self.stop(reason)
-                        raise SafetyStop(reason.value, f"monitor stopped the FR3 at t={state.t:.3f} s (TCP at "
-                                                       f"{np.round(state.tcp_pose[:3, 3], 4).tolist()} m)")
+                    self._check(current, state)
+                    self._raise_if_tripped()
             if until is not None and until():
                 return
             remaining = t - time.monotonic()
@@ -422,6 +506,10 @@ class FrankyArm:
         self._stopped = reason
         detail = f": {self._error}" if self._error is not None and reason is StopReason.ROBOT_ERROR else ""
         logger.warning("FR3: stop (%s)%s", reason.value, detail)
+        self._end_tracker()
+
+    def _end_tracker(self) -> None:
+        """Hold the measured pose, then end the tracker session (TorqueStopMotion) and its feeder thread."""
         thread, tracker = self._thread, self._tracker
         if thread is None:
             return
@@ -444,6 +532,68 @@ class FrankyArm:
         except self._errors() as exc:
             self._fail(_text(exc))  # a fault that raced with the stop (sticky)
 
+    def home(self, q: npt.ArrayLike, speed_factor: float = 0.1, *, tolerance_rad: float = HOME_TOLERANCE_RAD,
+             settle_s: float = HOME_SETTLE_S) -> None:
+        """Move the joints to `q` (7, rad) with a blocking franky `JointMotion` (time-optimal, jerk-limited, at
+        `speed_factor` × the FR3's velocity/acceleration/jerk limits), e.g. to the start posture before each
+        episode; the operator should confirm first: the move is not watched by the state monitor (libfranka's
+        reflexes still are).
+
+        Ends a running tracker first (hold, torque stop); it restarts on the next `set_trajectory`/`hold`, and
+        this neither needs nor clears `reset()`. Returns once every joint is within `tolerance_rad` of `q`
+        (waiting up to `settle_s` after franky's motion finished). RobotError on a bad `q`, on a libfranka
+        failure (sticky, like a reflex while tracking: `recover()`) or when `q` is not reached. SafetyStop
+        while a monitor trip is pending (`reset()` first). Ctrl-C stops the motion and re-raises.
+        """
+        self._check_open()
+        self._raise_if_failed()
+        if self._trip is not None:
+            reason, detail = self._trip
+            raise SafetyStop(reason.value, f"{detail}; reset() before homing")
+        target = np.asarray(q, dtype=np.float64)
+        if target.shape != (7,) or not np.all(np.isfinite(target)):
+            raise RobotError(f"home: q must be 7 finite joint angles, got {np.asarray(q).tolist()}")
+        outside = np.flatnonzero((target <= FR3_JOINT_LOWER) | (target >= FR3_JOINT_UPPER))
+        if outside.size:
+            raise RobotError(f"home: joints {(outside + 1).tolist()} of {np.round(target, 4).tolist()} lie outside "
+                             f"the FR3 limits [{FR3_JOINT_LOWER.tolist()}, {FR3_JOINT_UPPER.tolist()}]")
+        if not 0.0 < speed_factor <= 1.0:
+            raise RobotError(f"home: speed_factor must be in (0, 1], got {speed_factor}")
+        if not (tolerance_rad > 0 and settle_s >= 0):
+            raise RobotError(f"home: expected tolerance_rad > 0 and settle_s >= 0, got {tolerance_rad}, {settle_s}")
+        self._end_tracker()
+        f = self._franky
+        with self._vendor("reading the robot state"):
+            q0 = np.array(self._robot.state.q, dtype=np.float64)
+        logger.info("FR3: homing to %s (%.3f rad at most) at %.0f %% speed", np.round(target, 3).tolist(),
+                    float(np.abs(target - q0).max()), 100 * speed_factor)
+        motion = f.JointMotion(f.JointState(target), relative_dynamics_factor=f.RelativeDynamicsFactor(speed_factor))
+        try:
+            self._robot.move(motion, asynchronous=True)
+            while not self._robot.join_motion(0.05):  # short joins: Ctrl-C is handled between them
+                pass
+        except KeyboardInterrupt:
+            logger.warning("FR3: homing interrupted (Ctrl-C): stopping the motion")
+            with suppress(*self._errors()):
+                self._robot.stop()
+                self._robot.join_motion(2.0)
+            raise
+        except self._errors() as exc:
+            self._error = f"FR3 at {self.host}: homing failed: {_text(exc)}"
+            logger.error("%s", self._error)
+            raise RobotError(self._error) from exc
+        deadline = time.monotonic() + settle_s
+        while True:
+            with self._vendor("reading the robot state"):
+                err = np.abs(np.array(self._robot.state.q, dtype=np.float64) - target)
+            if err.max() <= tolerance_rad:
+                break
+            if time.monotonic() > deadline:
+                raise RobotError(f"FR3 at {self.host}: homing ended {err.max():.4f} rad from the target (joint "
+                                 f"{int(err.argmax()) + 1}; tolerance {tolerance_rad} rad)")
+            time.sleep(_POLL_S)
+        logger.info("FR3: homed (max joint error %.4f rad)", float(err.max()))
+
     @property
     def stopped(self) -> StopReason | None:
         """The reason of the last stop(), None while tracking."""
@@ -460,12 +610,14 @@ class FrankyArm:
         return self._running()
 
     def reset(self) -> None:
-        """Clear the stop so the next `set_trajectory`/`hold` starts a new tracker; does not move the arm.
-        A libfranka error stays until `recover()`."""
+        """Clear the stop, a monitor trip and the current monitor, so the next `set_trajectory`/`hold` starts a
+        new tracker; does not move the arm. A libfranka error stays until `recover()`."""
         self._check_open()
         if self._running():
-            self.stop(StopReason.DONE)
+            self.stop(self.tripped or StopReason.DONE)
         self._stopped = None
+        self._trip = None
+        self._monitor = None
         with self._lock:
             self._sampler = None
 
@@ -479,6 +631,7 @@ class FrankyArm:
         logger.warning("FR3 at %s: recovered (was: %s)", self.host, self._error)
         self._error = None
         self._stopped = None
+        self._trip = None
 
     def close(self) -> None:
         """Stop (if tracking) and drop the connection; idempotent."""

@@ -10,9 +10,12 @@ source (`InProcessSource`, `InferenceClient`). On the robot clock, every 1/rate 
    submitted; the arm keeps tracking the current plan meanwhile (`arm.wait_until(..., until=future.done)`);
 3. when the chunk arrives, `ChunkExecutor.add_chunk` makes the plan (skipping actions whose time has passed,
    ensembling), `SafetyFilter` checks it (workspace, table, per-step jumps) and the arm tracks it (the backend
-   retimes it to the interpolator's speed limits); the gripper is commanded the plan's width one tick ahead;
+   retimes it to the interpolator's speed limits); the gripper is commanded the plan's width one tick ahead
+   (unless it streams the trajectory's widths itself: `follows_trajectory`, the simulated gripper at 200 Hz);
 4. the stale-chunk watchdog holds the arm, then stops it, when no chunk comes; the state monitor checks every
-   control tick (workspace, speed, joint margins, external force).
+   control tick (workspace, the end effector above the table, tilt, speed, joint margins, external force); with
+   live sensors (`Sensors.ages()`) a stale stream holds the arm (no observation sent, no chunk applied), then
+   stops it (StopReason.STALE_SENSOR).
 
 The episode ends when the task reports done, at its duration, at a safety stop, an inference failure, a robot
 error, or Ctrl-C (KeyboardInterrupt → StopReason.INTERRUPTED); the arm is always stopped (`arm.stop(reason)`)
@@ -42,9 +45,23 @@ import numpy as np
 
 from polyumi.host.deploy.executor import ChunkPlan, LatencyStats
 from polyumi.host.deploy.interpolate import limit_speed
-from polyumi.host.deploy.safety import SafetyConfig, SafetyFilter, SafetyMonitor, Watchdog, WatchdogState
+from polyumi.host.deploy.safety import (
+    SafetyConfig,
+    SafetyFilter,
+    SafetyMonitor,
+    SensorWatchdog,
+    Watchdog,
+    WatchdogState,
+)
 from polyumi.host.deploy.types import Arm, ArmState, Gripper, SensorFrame, Sensors, StopReason, Trajectory
-from polyumi.host.errors import DeployError, InferenceError, RobotError, SafetyStop, SimError
+from polyumi.host.errors import (
+    DeployError,
+    InferenceError,
+    RobotError,
+    SafetyStop,
+    SimError,
+    TransientInferenceError,
+)
 from polyumi.learning.data.features import AUDIO_RATE, AUDIO_WINDOW_S, HISTORY, RATE_HZ, RawObservation
 
 logger = logging.getLogger(__name__)
@@ -106,7 +123,11 @@ class DeployConfig:
     duration_s: the episode's length on the robot clock (None: the task's `duration_s`; required without a task).
     rate_hz / history / audio_window_s: the observation as the policy was trained (10 Hz, 2 frames, 0.5 s).
     latency_s: extra latency injected on the robot clock (see the module docstring); 0 adds none.
-    blocking: wait for each chunk with the robot clock stopped (simulation only: reproducible rollouts).
+    blocking: wait for each chunk with the robot clock stopped (simulation only: reproducible rollouts). The
+        stale-chunk watchdog then counts robot time only, which stands still while the policy runs; a policy that
+        hangs ends the episode (StopReason.INFERENCE) after `inference_timeout_s` of WALL time instead.
+    inference_timeout_s: blocking only: the wall-clock budget for one chunk (a checkpoint on a slow CPU may take
+        seconds; a hung one must not stall the command forever).
     approach_speed / approach_angular_speed: m/s, rad/s when moving to the episode's start pose (before t = 0,
         not recorded); the chunks' speed limits are the arm backend's (interpolate.limit_speed).
     settle_s: hold at the start pose before the episode starts.
@@ -119,6 +140,7 @@ class DeployConfig:
     audio_window_s: float = AUDIO_WINDOW_S
     latency_s: float = 0.0
     blocking: bool = False
+    inference_timeout_s: float = 30.0
     approach_speed: float = 0.1
     approach_angular_speed: float = 0.5
     settle_s: float = 0.3
@@ -128,7 +150,7 @@ class DeployConfig:
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise DeployError(f"DeployConfig.duration_s: expected a positive number of seconds or None, got "
                               f"{self.duration_s}")
-        for name in ("rate_hz", "audio_window_s", "approach_speed", "approach_angular_speed"):
+        for name in ("rate_hz", "audio_window_s", "approach_speed", "approach_angular_speed", "inference_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise DeployError(f"DeployConfig.{name}: expected > 0, got {v}")
@@ -229,10 +251,15 @@ class _Episode:
         self.next_obs = 0.0
         self.steps = 0
         self.chunks = 0
+        self.transient_failures = 0  # requests that failed but may succeed when asked again (TransientInferenceError)
         self.holding = False
         self.last_latency = 0.0
         self._floor = -math.inf
         self.t0 = arm.now()
+        self.streams_widths = bool(getattr(gripper, "follows_trajectory", False))
+        ages = getattr(sensors, "ages", None)
+        self.sensor_ages: Callable[[], dict[str, float]] | None = ages if callable(ages) else None
+        self.sensor_watchdog = SensorWatchdog(safety)
 
     # --- the monitor every control tick sees -------------------------------------------------------------------
     def _check(self, state: ArmState) -> StopReason | None:
@@ -305,7 +332,11 @@ class _Episode:
         self.pending = _Pending(self.source.submit(obs), t_obs=latest.t, pose=latest.pose, width=latest.width)
 
     def command_gripper(self, now: float) -> None:
-        """The plan's width one tick ahead (the gripper moves there meanwhile, rate-limited); not while holding."""
+        """The plan's width one tick ahead (the gripper moves there meanwhile, rate-limited); not while holding,
+        and never to a gripper that streams the trajectory's widths itself (`follows_trajectory`: SimGripper at
+        200 Hz; a command would override its streaming with 10 Hz steps)."""
+        if self.streams_widths:
+            return
         if self.traj is not None and self.traj.widths.size and not self.holding:
             self.gripper.command(float(np.interp(now + self.dt, self.traj.times, self.traj.widths)))
 
@@ -317,7 +348,17 @@ class _Episode:
         try:
             chunk = p.future.result(timeout=0)
         except (CancelledError, FutureTimeout) as exc:
-            raise _Stop(StopReason.INFERENCE, f"the chunk request ended without a chunk ({exc!r})") from exc
+            detail = f"the chunk request ended without a chunk ({exc!r})"
+            logger.warning("inference failed: %s", detail)
+            raise _Stop(StopReason.INFERENCE, detail) from exc
+        except TransientInferenceError as exc:
+            # one request failed but the server may answer the next (a timeout; the client reconnects): keep
+            # tracking the current plan, ask again at once, and let the chunk watchdog hold / stop if it persists
+            self.transient_failures += 1
+            logger.warning("inference: request failed (%s); executing the current plan and asking again "
+                           "(%d so far this episode)", exc, self.transient_failures)
+            self.next_obs = self.arm.now()
+            return
         except InferenceError as exc:
             logger.warning("inference failed: %s", exc)
             raise _Stop(StopReason.INFERENCE, str(exc)) from exc
@@ -328,6 +369,9 @@ class _Episode:
             logger.warning("inference failed: unusable chunk: %s", exc)
             raise _Stop(StopReason.INFERENCE, f"unusable chunk: {exc}") from exc
         self.last_latency = plan.latency
+        if self.sensor_watchdog.state is not WatchdogState.RUN:  # observed from a stale stream: not executed
+            logger.info("sensor watchdog: dropping a chunk observed while a stream was stale")
+            return
         state = self.arm.state()
         tcp = np.asarray(state.tcp_pose, dtype=np.float64)
         traj = plan.trajectory
@@ -364,10 +408,16 @@ class _Episode:
                 continue
             ready_at = p.t_obs + self.cfg.latency_s
             if self.cfg.blocking and not p.future.done():
-                try:  # the robot clock stands still (simulation) while the policy runs
-                    p.future.result(timeout=max(self.watchdog.stop_deadline - self._now(), 0.0) + _EPS)
+                # the robot clock stands still (simulation) while the policy runs: no robot time passes, so the
+                # watchdog has nothing to count; a wall-clock budget catches a hung policy
+                t_wait = time.monotonic()
+                try:
+                    p.future.result(timeout=self.cfg.inference_timeout_s)
                 except FutureTimeout:
-                    self._wait(self.watchdog.stop_deadline)  # the clock catches up with the watchdog
+                    detail = (f"no chunk after {time.monotonic() - t_wait:.1f} s of wall time with the robot clock "
+                              f"stopped (inference_timeout_s {self.cfg.inference_timeout_s:g} s)")
+                    logger.warning("inference failed: %s", detail)
+                    raise _Stop(StopReason.INFERENCE, detail) from None
                 except (InferenceError, CancelledError):
                     pass  # apply() turns it into the stop
             if p.future.done():
@@ -381,6 +431,21 @@ class _Episode:
                 self._stale()
                 deadline = min(t_next, self._watchdog_deadline())
                 self._wait(deadline, until=p.future.done)
+
+    def check_sensors(self) -> bool:
+        """The sensor watchdog on live streams (`Sensors.ages()`, LiveSensors): hold while one is stale, stop when
+        it stays so; True when the observation may be sent."""
+        if self.sensor_ages is None:
+            return True
+        verdict = self.sensor_watchdog.check(self.sensor_ages())
+        if verdict is WatchdogState.STOP:
+            raise _Stop(StopReason.STALE_SENSOR, self.sensor_watchdog.detail)
+        if verdict is WatchdogState.HOLD:
+            if not self.holding:
+                self.arm.hold()
+                self.holding = True
+            return False
+        return True
 
     def _watchdog_deadline(self) -> float:
         return self.watchdog.stop_deadline if self.holding else self.watchdog.hold_deadline
@@ -419,13 +484,14 @@ class _Episode:
             self.sample()
             now = self._now()
             self.steps += 1
+            fresh = self.check_sensors()
             self.command_gripper(now)
             self.status()
             if self.task is not None and self.task.done():
                 return StopReason.DONE, "the task reports done"
             if now >= end - _EPS:
                 return StopReason.DONE, f"ran the episode's {self.duration:g} s"
-            if self.pending is None and self.next_obs - now <= self.dt / 2:
+            if fresh and self.pending is None and self.next_obs - now <= self.dt / 2:
                 self.submit()
             self.wait_tick(min(self.t0 + self.steps * self.dt, end))
 
@@ -446,6 +512,9 @@ def run_episode(arm: Arm, gripper: Gripper, sensors: Sensors, source: ChunkSourc
         reason, detail = ep.run(start_pose)
     except _Stop as stop:
         reason, detail = stop.reason, stop.detail
+    except SafetyStop as exc:  # a trip the arm raised outside wait_until (FrankyArm's feeder thread monitors too)
+        reason, detail = StopReason(exc.reason), exc.detail
+        logger.warning("safety stop (%s): %s", exc.reason, exc.detail)
     except KeyboardInterrupt:
         reason, detail = StopReason.INTERRUPTED, "Ctrl-C"
         logger.warning("interrupted (Ctrl-C): stopping the arm")
@@ -476,7 +545,8 @@ def run_episode(arm: Arm, gripper: Gripper, sensors: Sensors, source: ChunkSourc
                            clipped=ep.filter.clipped, duration_s=max(t_end - ep.t0, 0.0),
                            wall_s=time.monotonic() - wall0,
                            extra={"peak_force_n": round(ep.monitor.peak_force, 3),
-                                  "peak_speed_mps": round(ep.monitor.peak_speed, 4)})
+                                  "peak_speed_mps": round(ep.monitor.peak_speed, 4),
+                                  "transient_inference_failures": ep.transient_failures})
     logger.info("episode ended (%s): %s; %d chunks in %.2f s, latency median %.0f ms, p95 %.0f ms",
                 reason.value, detail, ep.chunks, result.duration_s, stats.median * 1e3, stats.p95 * 1e3)
     if recorder is not None:

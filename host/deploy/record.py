@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -63,6 +64,8 @@ class RolloutRecorder:
         self.t0: float | None = None
         self._pose_t: list[float] = []
         self._poses: list[np.ndarray] = []
+        # the real arm's monitor (and so add_state) runs in its feeder thread, while the loop builds the episode
+        self._pose_lock = threading.Lock()
         self._frame_t: list[float] = []
         self._wrist: list[np.ndarray] = []
         self._tactile: list[np.ndarray] = []
@@ -83,8 +86,10 @@ class RolloutRecorder:
         # a backend's state may be one control tick older than its clock (SimArm: the tick's start)
         if t < -self.pose_period or (self._pose_t and t - self._pose_t[-1] < self.pose_period - 1e-9):
             return
-        self._pose_t.append(t)
-        self._poses.append(np.array(state.tcp_pose, dtype=np.float64))
+        pose = np.array(state.tcp_pose, dtype=np.float64)
+        with self._pose_lock:
+            self._pose_t.append(t)
+            self._poses.append(pose)
 
     def add_frame(self, frame: SensorFrame, width: float, *, audio: bool = True) -> None:
         """One tick's sensor frame and finger width; `audio=False` drops the frame's audio (before t = 0)."""
@@ -135,11 +140,15 @@ class RolloutRecorder:
             wrist=ImageStream(np.stack(self._wrist), np.asarray(self._frame_t)),
             tactile=ImageStream(np.stack(self._tactile), np.asarray(self._frame_t)),
             audio=AudioStream(pcm, t0=float(self._audio_t0 or 0.0)),
-            pose=PoseStream(np.asarray(self._pose_t), np.stack(self._poses)),
+            pose=PoseStream(*self._pose_snapshot()),
             gripper=GripperStream(np.asarray(self._width_t), np.asarray(self._widths)),
             meta=EpisodeMeta(task=self.task, scene=self.scene, success=success, quality=_jsonable(quality),
                              provenance=_jsonable(self.provenance)),
         )
+
+    def _pose_snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._pose_lock:
+            return np.asarray(self._pose_t, dtype=np.float64), np.stack(self._poses)
 
     def finish(self, result: EpisodeResult) -> str | None:
         """Write the episode (when there is a writer and anything was recorded); its id, or None."""

@@ -36,6 +36,7 @@ class StopReason(enum.StrEnum):
     SPEED = "speed"  # the TCP moved faster than the speed limit
     JUMP = "jump"  # a commanded target jumped further than the per-step limit
     STALE_CHUNK = "stale_chunk"  # no new chunk within the watchdog's stop timeout
+    STALE_SENSOR = "stale_sensor"  # a live sensor stream delivered nothing within the sensor watchdog's timeout
     JOINT_LIMIT = "joint_limit"  # a joint came within its margin of a limit
     EXTERNAL_FORCE = "external_force"  # the estimated external force exceeded the limit
     INFERENCE = "inference"  # the inference server failed and the client gave up

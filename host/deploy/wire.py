@@ -6,18 +6,25 @@ stream into frames; `send_message` / `recv_message` are the thin socket shell th
 * An array travels as msgpack ext type `ARRAY_EXT` (1) holding ``[dtype.str, shape, raw C-order bytes]``:
   the dtype string carries the byte order (``'<f4'``), so both ends agree without pickle, which would let a
   peer run arbitrary code. Only plain numeric dtypes (bool, integers, floats, complex) are accepted; object,
-  string and structured arrays are refused on both sides.
+  string and structured arrays are refused on both sides. Decoded arrays are in this machine's byte order
+  (a ``'>f4'`` array arrives as ``'<f4'`` on x86: torch.from_numpy refuses non-native arrays), and a header
+  whose element count × itemsize exceeds `max_frame` is refused before anything is allocated.
 * numpy scalars become Python numbers (timing fields); tuples become lists (msgpack has no tuple).
 * A frame is a 4-byte big-endian length followed by that many bytes of msgpack; a frame longer than
   `max_frame` (default `MAX_FRAME`, 64 MiB) is refused before it is read, so a bad peer cannot exhaust memory.
+* `send_message` / `recv_message` take an optional `deadline` (a time.monotonic() instant) for the whole
+  message, not for each recv: a peer that trickles a byte at a time still times out.
 
 See docs/inference-server.md for the messages.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import socket
 import struct
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -46,6 +53,8 @@ WIRE_VERSION = 1
 ARRAY_EXT = 1
 MAX_FRAME = 64 * 1024 * 1024
 _HEADER = struct.Struct(">I")
+#: numpy's own limit is 64; no message here needs more than a handful.
+MAX_DIMS = 32
 #: numpy dtype kinds that travel: bool, signed / unsigned integers, floats, complex (never object 'O',
 #: strings 'S'/'U', structured 'V', datetimes 'M'/'m').
 _KINDS = frozenset("biufc")
@@ -69,7 +78,7 @@ def _default(obj: Any) -> Any:
                          "bytes, None and numeric numpy arrays)")
 
 
-def _ext_hook(code: int, data: bytes) -> Any:
+def _ext_hook(code: int, data: bytes, max_bytes: int = MAX_FRAME) -> Any:
     if code != ARRAY_EXT:
         raise InferenceError(f"decode: unknown msgpack ext type {code} (expected {ARRAY_EXT}, a numpy array)")
     try:
@@ -78,14 +87,19 @@ def _ext_hook(code: int, data: bytes) -> Any:
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise InferenceError(f"decode: malformed array header ({exc})") from exc
     _check_dtype(dtype, "decode")
-    if (not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape)
+    if (not isinstance(shape, list) or len(shape) > MAX_DIMS
+            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
             or not isinstance(raw, bytes)):
         raise InferenceError(f"decode: malformed array (shape {shape!r}, payload {type(raw).__name__})")
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize  # Python ints: a 2**40 x 2**40 header cannot wrap around
+    if expected > max_bytes:
+        raise InferenceError(f"decode: array {dtype.str}{tuple(shape)} would need {expected} bytes, over the "
+                             f"limit of {max_bytes}")
     if len(raw) != expected:
         raise InferenceError(f"decode: array {dtype.str}{tuple(shape)} needs {expected} bytes, got {len(raw)}")
-    # a copy: frombuffer is read-only and would keep the whole frame alive
-    return np.frombuffer(raw, dtype=dtype).reshape(shape).copy()
+    array = np.frombuffer(raw, dtype=dtype).reshape(shape)
+    # a copy either way: frombuffer is read-only and would keep the whole frame alive
+    return array.copy() if dtype.isnative else array.astype(dtype.newbyteorder("="))
 
 
 def packb(message: Any) -> bytes:
@@ -97,10 +111,12 @@ def packb(message: Any) -> bytes:
     return out
 
 
-def unpackb(data: bytes) -> Any:
-    """The message in msgpack bytes; InferenceError when they are malformed or hold a refused array."""
+def unpackb(data: bytes, max_frame: int = MAX_FRAME) -> Any:
+    """The message in msgpack bytes; InferenceError when they are malformed or hold a refused array (or one
+    larger than `max_frame` bytes)."""
+    hook = functools.partial(_ext_hook, max_bytes=max_frame)
     try:
-        return msgpack.unpackb(data, ext_hook=_ext_hook, raw=False, use_list=True, strict_map_key=True)
+        return msgpack.unpackb(data, ext_hook=hook, raw=False, use_list=True, strict_map_key=True)
     except InferenceError:
         raise
     except (ValueError, TypeError, msgpack.UnpackException, msgpack.ExtraData) as exc:
@@ -140,16 +156,30 @@ class FrameDecoder:
         return len(self._buf)
 
 
-def send_message(sock: socket.socket, message: Any, max_frame: int = MAX_FRAME) -> int:
-    """Encode and send one message; returns the frame's size in bytes. OSError when the connection breaks."""
+def _remaining(sock: socket.socket, deadline: float | None) -> None:
+    """Bound the next socket call by what is left until `deadline`; TimeoutError when nothing is."""
+    if deadline is None:
+        return
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise TimeoutError("the message's deadline passed")
+    sock.settimeout(left)
+
+
+def send_message(sock: socket.socket, message: Any, max_frame: int = MAX_FRAME, *,
+                 deadline: float | None = None) -> int:
+    """Encode and send one message; returns the frame's size in bytes. OSError when the connection breaks,
+    TimeoutError when `deadline` (time.monotonic()) passes first (sendall's timeout bounds the whole send)."""
     frame = encode_frame(packb(message), max_frame)
+    _remaining(sock, deadline)
     sock.sendall(frame)
     return len(frame)
 
 
-def _recv_exactly(sock: socket.socket, n: int) -> bytes | None:
+def _recv_exactly(sock: socket.socket, n: int, deadline: float | None) -> bytes | None:
     buf = bytearray()
     while len(buf) < n:
+        _remaining(sock, deadline)
         chunk = sock.recv(min(n - len(buf), 1 << 20))
         if not chunk:
             if buf:
@@ -159,22 +189,23 @@ def _recv_exactly(sock: socket.socket, n: int) -> bytes | None:
     return bytes(buf)
 
 
-def recv_message(sock: socket.socket, max_frame: int = MAX_FRAME) -> Any:
+def recv_message(sock: socket.socket, max_frame: int = MAX_FRAME, *, deadline: float | None = None) -> Any:
     """The next message, or None when the peer closed the connection cleanly between messages.
 
-    ConnectionError when it closed mid-frame, TimeoutError (socket.timeout) when the socket's timeout passed,
+    ConnectionError when it closed mid-frame, TimeoutError when `deadline` (time.monotonic()) passed before
+    the whole message arrived (without a deadline: when one recv outlasted the socket's own timeout),
     InferenceError for an oversized frame or malformed bytes.
     """
-    header = _recv_exactly(sock, _HEADER.size)
+    header = _recv_exactly(sock, _HEADER.size, deadline)
     if header is None:
         return None
     (n,) = _HEADER.unpack(header)
     if n > max_frame:
         raise InferenceError(f"peer announced a frame of {n} bytes, over the limit of {max_frame}")
-    payload = _recv_exactly(sock, n) if n else b""
+    payload = _recv_exactly(sock, n, deadline) if n else b""
     if payload is None:
         raise ConnectionError("connection closed after a frame header")
-    return unpackb(payload)
+    return unpackb(payload, max_frame)
 
 
 _OBS_KEYS = ("wrist", "tactile", "audio", "poses", "widths", "start_pose")

@@ -29,11 +29,13 @@ from polyumi.host.deploy.controller import CartesianImpedance, DynamicsSample, I
 from polyumi.host.deploy.interpolate import MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, TrajectorySampler, limit_speed
 from polyumi.host.deploy.types import ArmState, StateMonitor, StopReason, Trajectory
 from polyumi.host.errors import SafetyStop, SimError
+from polyumi.host.sim.scene import route_mujoco_warnings
 
 if TYPE_CHECKING:
     from polyumi.host.sim.scene import Scene
 
 logger = logging.getLogger(__name__)
+route_mujoco_warnings()  # MuJoCo's default handler would append to ./MUJOCO_LOG.TXT
 
 __all__ = ["GRIPPER_MAX_SPEED", "GRIPPER_PERIOD_TICKS", "SimArm", "SimGripper"]
 
@@ -47,9 +49,12 @@ class SimGripper:
     """The PolyUMI fingers in MuJoCo (types.Gripper): continuous position control at 200 Hz, rate-limited.
 
     `command` sets the target opening; every 5 ms `update` moves the actuator's setpoint towards it by at most
-    `max_speed`·5 ms. A trajectory with widths streams its width targets through `follow` (the newest of
-    `command` and `follow` wins).
+    `max_speed`·5 ms. A trajectory with widths streams its width targets through `follow`: SimArm.set_trajectory
+    does it, and each 200 Hz update then samples the trajectory's (linearly interpolated) width, so the loop
+    must not also call `command` (`follows_trajectory` tells it so; the newest of `command` and `follow` wins).
     """
+
+    follows_trajectory = True  # the arm streams a trajectory's widths at 200 Hz: do not `command` them too
 
     def __init__(self, scene: Scene, max_speed: float = GRIPPER_MAX_SPEED,
                  period_s: float = GRIPPER_PERIOD_TICKS * 0.001) -> None:
@@ -185,10 +190,11 @@ class SimArm:
         self._closed = False
         self.controller_ticks = 0
         self._timed = 0
-        # MuJoCo resets the data when it meets a bad state; these warnings mean the rollout is lost.
-        self._unstable = self.data.warning
-        self._unstable_kinds = np.array([int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQPOS),
-                                         int(mujoco.mjtWarning.mjWARN_BADQVEL)])
+        # MuJoCo's warning counters (a live view): a new BADQACC / BADQPOS / BADQVEL means MuJoCo met a diverging
+        # state and reset it, BADCTRL a non-finite control, CONTACTFULL / CNSTRFULL dropped contacts: the rollout
+        # is lost, so the arm stops with ROBOT_ERROR (like a libfranka reflex) and raises SimError.
+        self._warnings = self.data.warning.number
+        self._warnings_seen = self._warnings.copy()
         self._window = int(timing_window)
         self._ctrl_ns = np.zeros(self._window, dtype=np.int64)
         self._tick_ns = np.zeros(self._window, dtype=np.int64)
@@ -282,6 +288,7 @@ class SimArm:
         self.gripper.reset()
         self._refresh()
         self._sync_command()
+        self._warnings_seen[:] = self._warnings
         self._wall0 = time.perf_counter()
         self._sim0 = float(self.data.time)
 
@@ -374,13 +381,11 @@ class SimArm:
         mujoco.mj_step2(m, d)
         for hook in self._hooks:
             hook(self.scene)
+        if d.time < self._sample_t or (self._warnings != self._warnings_seen).any():
+            self._check_warnings()
         n = self.controller_ticks
         if n % GRIPPER_PERIOD_TICKS == 0:
             self.gripper.update(float(d.time), self._scratch_pose)
-        if n % 10 == 0 and self._unstable.number[self._unstable_kinds].any():
-            raise SimError(f"SimArm: the simulation went unstable at t={d.time:.3f} s (MuJoCo reset it): "
-                           + ", ".join(mujoco.mjtWarning(int(k)).name for k in self._unstable_kinds
-                                       if self._unstable.number[k]))
         i = self._timed % self._window
         self._ctrl_ns[i] = t1 - t0
         self._timed += 1
@@ -388,6 +393,25 @@ class SimArm:
         self._tick_ns[i] = time.perf_counter_ns() - t_start
         if self.realtime and n % 10 == 0:
             self._pace()
+
+    def _check_warnings(self) -> None:
+        """A warning counter changed (or the clock went back) during the last step: on a new MuJoCo warning, stop
+        with ROBOT_ERROR and raise SimError naming it. MuJoCo's reset of a diverging state zeroes the counters,
+        then counts the cause again; a plain scene.reset() only zeroes them (no error)."""
+        w, seen = self._warnings, self._warnings_seen
+        new = w > seen
+        if self.data.time < self._sample_t:
+            new |= w > 0
+        counts = np.where(w > seen, w - seen, w)[new]
+        seen[:] = w
+        if not new.any():
+            return
+        names = ", ".join(f"{mujoco.mjtWarning(int(k)).name} ({int(c)}x)"
+                          for k, c in zip(np.flatnonzero(new), counts, strict=True))
+        t = self._sample_t
+        self.stop(StopReason.ROBOT_ERROR)
+        raise SimError(f"SimArm: MuJoCo warned in the step at t={t:.3f} s: {names} (the simulation is unstable or "
+                       "overloaded; MuJoCo resets a diverging state)")
 
     def _pace(self) -> None:
         """Sleep while simulated time is ahead of the wall clock; after a long pause, re-anchor instead of

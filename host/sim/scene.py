@@ -51,10 +51,26 @@ __all__ = [
     "SceneConfig",
     "SceneHandles",
     "build_scene",
+    "route_mujoco_warnings",
     "warning_names",
 ]
 
 logger = logging.getLogger(__name__)
+
+
+def _log_mujoco_warning(text: str) -> None:
+    logger.warning("MuJoCo: %s", text.strip())
+
+
+def route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to logging instead of its default handler, which prints them and appends them to
+    ./MUJOCO_LOG.TXT in the working directory. Installed once on import; a handler someone else installed is
+    kept. (data.warning still counts them: build_scene and SimArm raise SimError on those.)"""
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_log_mujoco_warning)
+
+
+route_mujoco_warnings()
 
 ARM_JOINTS = tuple(f"fr3_joint{i}" for i in range(1, 8))
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Nm, the FR3 datasheet

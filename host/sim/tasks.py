@@ -15,12 +15,14 @@ and a numeric "score"). Use:
 * `WipeTask` ("wipe"): the paper's board wiping. A ~25 cm ink line (position, angle and length slightly
   randomized) on a whiteboard; an eraser held between the fingers. Ink is erased where the eraser's felt lies on
   it while it presses the board with more than `erase_force_n`; erased ink turns transparent, so the wrist camera
-  sees the progress. Scored as in the paper: full success when the whole line is erased (≥ `full_fraction`,
-  95 %), failure when board contact was lost (no contact for longer than `contact_loss_s` after the first
-  contact, before the line was done — or no contact at all), partial otherwise (contact kept, ink left).
+  sees the progress. Scored as in the paper, failure first: failure when board contact was lost (no contact
+  for longer than `contact_loss_s` after the first contact, before the line was complete — or no contact at
+  all), even if the line ends erased; else full success when the complete line is erased (every segment, each
+  sampled at its ends, centre and both ink edges: `full_fraction` = 1.0); else partial (contact kept, ink left).
 * `PushTask` ("push"): push a block across the table into a goal disc with a paddle held between the fingers.
   The pusher must keep the block's face in contact and steer it; full when the block's centre ends within
-  `goal_radius_m` of the goal, partial when it ends at least half-way there, failure otherwise (or tipped over).
+  `goal_radius_m` of the goal, partial when it ends at least half-way there, failure otherwise — and failure,
+  whatever the end state, when the block tipped over at any time or left the table.
 """
 
 from __future__ import annotations
@@ -223,7 +225,7 @@ class WipeConfig:
     length_jitter: float = 0.02  # ± uniform
     position_jitter: float = 0.03  # ± uniform on x and y of the line's centre
     angle_jitter: float = math.radians(10.0)  # ± uniform about the nominal direction (across the robot, y)
-    segments: int = 50  # the line is erased in this many pieces (5 mm each)
+    segments: int = 50  # the line is erased (turns transparent) in this many pieces (5 mm each)
     ink_half_width: float = 0.003  # a 6 mm marker stroke
     eraser_half: tuple[float, float] = (0.03, 0.012)  # felt footprint: 6 cm across the stroke, 2.4 cm along it
     eraser_height: float = 0.03  # TCP → felt face; the felt reaches 2 cm beyond the fingertips
@@ -233,8 +235,8 @@ class WipeConfig:
     contact_force_n: float = 0.5  # "in contact" for the scoring
     force_filter_s: float = 0.02  # time constant of the low-pass on the normal force (see _ContactLog)
     face_tolerance: float = 0.0015  # ink within this distance of the felt's face counts as under it
-    full_fraction: float = 0.95  # full success at or above this erased fraction
-    contact_loss_s: float = 0.5  # no contact for longer than this (after the first, before done) = lost
+    full_fraction: float = 1.0  # full success at or above this erased fraction of segments (all: "complete")
+    contact_loss_s: float = 0.5  # no contact for longer than this (after the first, before complete) = lost
     release_s: float = 0.3  # done: the line is erased and the eraser has been off the board this long
     check_every: int = 5  # physics steps between two checks (5 ms at 1 kHz)
     press_m: float = 0.006  # the expert's target depth below the board (≈ 12 N at the default 2000 N/m)
@@ -288,6 +290,7 @@ class WipeTask(Task):
         self._center_xy = center
         self._dir_xy = direction
         self._erased = np.zeros(c.segments, dtype=bool)
+        self._covered = np.zeros((c.segments, 9), dtype=bool)  # which of each segment's ink_samples were wiped
         self._erase_t = np.full(c.segments, np.nan)
         self._buf = np.zeros(6)
         self._reset_score(0.0)
@@ -307,6 +310,20 @@ class WipeTask(Task):
         a, b = self.line_ends(table_z)
         u = (np.arange(self.config.segments) + 0.5) / self.config.segments
         return a[None] + u[:, None] * (b - a)[None]
+
+    def ink_samples(self, table_z: float) -> FloatArray:
+        """(segments, 9, 3) the points that must all lie under the pressing felt for a segment to count as
+        erased: its two ends and its centre along the line, each on the stroke's centre line and both edges.
+        Neighbouring segments share their end points, so a segment is never erased by a felt that only clipped
+        its middle, and the line's two ends must be reached."""
+        c = self.config
+        a, b = self.line_ends(table_z)
+        u = (np.arange(c.segments)[:, None] + np.array([0.0, 0.5, 1.0])[None]) / c.segments  # (segments, 3)
+        along = a[None, None] + u[..., None] * (b - a)[None, None]  # (segments, 3, 3)
+        normal = np.array([-self._dir_xy[1], self._dir_xy[0], 0.0]) * c.ink_half_width
+        across = np.array([-1.0, 0.0, 1.0])[:, None] * normal[None]  # (3, 3)
+        points: FloatArray = (along[:, :, None, :] + across[None, None]).reshape(c.segments, 9, 3)
+        return points
 
     def fixtures(self) -> list[Fixture]:
         return [self._add_board, self._add_eraser]
@@ -363,7 +380,8 @@ class WipeTask(Task):
         self._ink_rgba = scene.model.geom_rgba[self._ink_ids].copy()
         self._ink_rgba[:, 3] = 1.0
         scene.model.geom_rgba[self._ink_ids] = self._ink_rgba
-        self._ink_pos = self.ink_centers(scene.config.table_height)
+        self._ink_pos = self.ink_samples(scene.config.table_height)
+        self._covered[:] = False
         self._erased[:] = False
         self._erase_t[:] = np.nan
         self._reset_score(scene.time)
@@ -374,6 +392,7 @@ class WipeTask(Task):
         self._tick = 0
         self._contact = _ContactLog(self.config.force_filter_s)
         self._complete_t: float | None = None  # when the erased fraction first reached full_fraction
+        # Contact gaps count from the first contact until the line is complete (then the eraser may lift).
 
     def on_step(self, scene: Scene) -> None:
         self._tick += 1
@@ -392,11 +411,14 @@ class WipeTask(Task):
         site = scene.tcp_site_id
         local = (self._ink_pos[todo] - d.site_xpos[site]) @ d.site_xmat[site].reshape(3, 3)  # the TCP's frame
         hx, hy = c.eraser_half
-        under = ((np.abs(local[:, 0]) <= hx) & (np.abs(local[:, 1]) <= hy)
-                 & (np.abs(local[:, 2] - c.eraser_height) <= c.face_tolerance))
+        under = ((np.abs(local[..., 0]) <= hx) & (np.abs(local[..., 1]) <= hy)
+                 & (np.abs(local[..., 2] - c.eraser_height) <= c.face_tolerance))  # (todo, 9)
         if not under.any():
             return
-        hit = todo[under]
+        self._covered[todo] |= under
+        hit = todo[self._covered[todo].all(axis=1)]
+        if not hit.size:
+            return
         self._erased[hit] = True
         self._erase_t[hit] = t
         scene.model.geom_rgba[self._ink_ids[hit], 3] = 0.0  # erased ink disappears from the cameras' view
@@ -411,30 +433,39 @@ class WipeTask(Task):
     def erased(self) -> npt.NDArray[np.bool_]:
         return self._erased.copy()
 
-    def success(self) -> str:
-        c = self.config
-        if self.erased_fraction() >= c.full_fraction:
-            return "full"
-        if self._contact.first is None:
-            return "failure"
-        gap = max(self._contact.max_gap_s, self._contact.open_gap(self._now))
-        return "failure" if gap > c.contact_loss_s else "partial"
-
-    def metrics(self) -> dict[str, Any]:
+    def max_contact_gap(self) -> float:
+        """The longest time without board contact between the first contact and the line's completion (s),
+        including a gap still open now on an incomplete line; 0 before the first contact."""
         gap = self._contact.max_gap_s
         if self._complete_t is None:
             gap = max(gap, self._contact.open_gap(self._now))
+        return gap
+
+    def contact_lost(self) -> bool:
+        """Board contact was lost during the task: never made, or a gap longer than `contact_loss_s`."""
+        return self._contact.first is None or self.max_contact_gap() > self.config.contact_loss_s
+
+    def success(self) -> str:
+        """The paper's precedence: a lost contact is a failure even when the line ends erased; then full when
+        the complete line is erased; otherwise partial (contact kept, ink left)."""
+        if self.contact_lost():
+            return "failure"
+        return "full" if self.erased_fraction() >= self.config.full_fraction else "partial"
+
+    def metrics(self) -> dict[str, Any]:
         return {
             "task": self.name,
             "seed": self.seed,
             "success": self.success(),
             "score": round(self.erased_fraction(), 4),
             "erased_fraction": round(self.erased_fraction(), 4),
+            "wiped_points_fraction": round(float(self._covered.mean()), 4),
+            "contact_lost": self.contact_lost(),
             "segments": int(self._erased.size),
             "erased_segments": int(self._erased.sum()),
             "line_length_m": round(self.length, 4),
             "completed_s": None if self._complete_t is None else round(self._complete_t - self._t0, 3),
-            "max_contact_gap_s": round(gap, 3),
+            "max_contact_gap_s": round(self.max_contact_gap(), 3),
             **self._contact.as_dict(self._t0),
         }
 
@@ -571,6 +602,8 @@ class PushTask(Task):
         self._d0 = self._dist
         self._speed = 0.0
         self._tilt = 0.0
+        self._max_tilt = 0.0  # over the episode: a block that tipped and fell back is still a failure
+        self._min_z = float(self._pos[2])
         self._min_dist = self._dist
 
     def _update_block(self, scene: Scene) -> None:
@@ -581,6 +614,8 @@ class PushTask(Task):
         w, x, y, _ = (float(v) for v in q[3:7])
         up_z = 1.0 - 2.0 * (x * x + y * y)  # the block's z axis, z component
         self._tilt = math.acos(max(-1.0, min(1.0, up_z)))
+        self._max_tilt = max(self._max_tilt, self._tilt)
+        self._min_z = min(self._min_z, float(self._pos[2]))
         self._speed = float(np.linalg.norm(scene.data.qvel[self._vadr: self._vadr + 3]))
         del w
 
@@ -594,9 +629,17 @@ class PushTask(Task):
                              self.config.check_every * float(scene.model.opt.timestep), count_gaps=True)
         self._update_block(scene)
 
-    def success(self) -> str:
+    def tipped(self) -> bool:
+        """The block tipped over (> `tipped_rad`) or fell off the table at any time during the episode."""
         c = self.config
-        if self._tilt > c.tipped_rad or self._pos[2] < self._table_z() - c.block_half:
+        return self._max_tilt > c.tipped_rad or self._min_z < self._table_z() - c.block_half
+
+    def success(self) -> str:
+        """Failure first (tipped over or off the table at any time, whatever the end state), then full (the
+        centre ends in the goal), partial (at least `partial_fraction` of the way), else failure. Losing the
+        paddle's contact is not a failure here: re-approaching a block is a legitimate push."""
+        c = self.config
+        if self.tipped():
             return "failure"
         if self._dist <= c.goal_radius_m:
             return "full"
@@ -616,6 +659,8 @@ class PushTask(Task):
             "initial_distance_m": round(self._d0, 4),
             "min_distance_m": round(self._min_dist, 4),
             "tilt_rad": round(self._tilt, 4),
+            "max_tilt_rad": round(self._max_tilt, 4),
+            "tipped": self.tipped(),
             **self._contact.as_dict(self._t0),
         }
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,11 +25,11 @@ if TYPE_CHECKING:
     from polyumi.host.sim.scene import Scene
 
 # The tracking bounds documented in docs/controller.md (default gains, MuJoCo twin with the FR3's joint friction).
-STEP_SETTLE_S = 0.8  # a 5 cm step settles within 3 mm after this long
-STEP_BAND_M = 0.003
-STEP_OVERSHOOT_M = 0.005
-STEP_FINAL_M = 0.0025
-CIRCLE_RMS_M = 0.0065  # r = 5 cm circle at 0.16 m/s, ±0.3 rad of yaw, 10 Hz waypoints
+STEP_SETTLE_S = 0.8  # a 5 cm step settles within 4 mm after this long
+STEP_BAND_M = 0.004
+STEP_OVERSHOOT_M = 0.001  # the step never passes the target (measured: it stops 1.3-2.4 mm short)
+STEP_FINAL_M = 0.0035  # friction leaves 1.8-3.0 mm after 1 s
+CIRCLE_RMS_M = 0.0055  # r = 5 cm circle at 0.16 m/s, ±0.3 rad of yaw, 10 Hz waypoints
 CIRCLE_ROT_RMS_RAD = math.radians(1.0)
 LINE_RMS_M = 0.005  # 0.1 m/s straight line
 
@@ -56,7 +57,9 @@ def _free_gains(**kw: float) -> ImpedanceGains:
 def test_gains_validate_and_broadcast() -> None:
     g = ImpedanceGains(translational_stiffness=400.0, rotational_stiffness=[10.0, 20.0, 30.0])
     np.testing.assert_allclose(g.stiffness, [400, 400, 400, 10, 20, 30])
-    np.testing.assert_allclose(g.damping, 2 * np.sqrt(g.stiffness))
+    np.testing.assert_allclose(g.damping, 2 * np.repeat([2.0, 1.0], 3) * np.sqrt(g.stiffness))
+    soft = ImpedanceGains(damping_ratio=0.7, rotational_damping_ratio=0.5)
+    np.testing.assert_allclose(soft.damping, 2 * np.repeat([0.7, 0.5], 3) * np.sqrt(soft.stiffness))
     np.testing.assert_allclose(ImpedanceGains().torque_limits, FR3_TORQUE_LIMITS)
     with pytest.raises(DeployError, match="translational_stiffness"):
         ImpedanceGains(translational_stiffness=[1.0, 2.0])
@@ -66,6 +69,8 @@ def test_gains_validate_and_broadcast() -> None:
         ImpedanceGains(translational_clip=0.0)
     with pytest.raises(DeployError, match="max_torque_rate"):
         ImpedanceGains(max_torque_rate=0.0)
+    with pytest.raises(DeployError, match="rotational_damping_ratio"):
+        ImpedanceGains(rotational_damping_ratio=-1.0)
     with pytest.raises(DeployError, match="posture_q"):
         CartesianImpedance(g, posture_q=np.zeros(6))
     with pytest.raises(DeployError, match="jacobian"):
@@ -307,6 +312,60 @@ def test_gripper_is_rate_limited_and_follows_trajectory_widths(arm: SimArm) -> N
                                   widths=np.array([0.05, 0.05])))
     arm.step(800)
     assert g.width() == pytest.approx(0.05, abs=2e-3)
+
+
+def test_gripper_streams_trajectory_widths_at_200hz(arm: SimArm) -> None:
+    from polyumi.host.sim.robot import SimGripper
+
+    g = arm.gripper
+    assert SimGripper.follows_trajectory is True and g.follows_trajectory
+    pose = arm.state().tcp_pose
+    times = arm.now() + 0.1 * np.arange(1, 13)  # 10 Hz waypoints over 1.2 s, closing 0.09 → 0.035 m at 0.05 m/s
+    widths = np.linspace(0.09, 0.035, len(times))
+    arm.set_trajectory(Trajectory(times=times, poses=np.repeat(pose[None], len(times), axis=0), widths=widths))
+    arm.step(150)
+    targets, setpoints = [], []
+    for _ in range(1000):  # one second inside the trajectory
+        arm.step(1)
+        targets.append(g.target)
+        setpoints.append(float(arm.data.ctrl[arm.scene.gripper_actuator_id]))
+    assert len(set(targets)) >= 150  # interpolated every 5 ms, not 10 Hz steps
+    assert len(set(setpoints)) >= 150
+    np.testing.assert_allclose(targets[-1], np.interp(arm.now(), times, widths), atol=0.05 * 0.005 + 1e-9)
+    assert abs(g.width() - targets[-1]) < 0.003  # the fingers follow
+    g.command(0.06)  # an explicit command ends the streaming
+    arm.step(20)
+    assert g.target == pytest.approx(0.06)
+
+
+def test_mujoco_warnings_stop_the_arm_and_go_to_logging(arm: SimArm, scene: Scene, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       caplog: pytest.LogCaptureFixture) -> None:
+    import mujoco
+
+    from polyumi.host.errors import SimError
+    from polyumi.host.sim.scene import route_mujoco_warnings
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo's default handler would write ./MUJOCO_LOG.TXT here
+    route_mujoco_warnings()
+    arm.step(10)
+    scene.data.qvel[scene.arm_dof_adr[3]] = np.nan  # a diverged state: MuJoCo resets it and counts BADQVEL
+    with caplog.at_level("WARNING"), pytest.raises(SimError, match="mjWARN_BADQVEL"):
+        arm.step(5)
+    assert arm.stopped is StopReason.ROBOT_ERROR
+    assert any("MuJoCo" in r.getMessage() for r in caplog.records)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    arm.reset()  # a plain reset zeroes the counters without an error
+    arm.step(10)
+    assert {arm.stopped} == {None}  # (a set: mypy keeps the narrowing from above)
+    seen: list[str] = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(seen.append)
+    try:
+        route_mujoco_warnings()  # an existing handler is kept
+        assert mujoco.get_mju_user_warning() is not previous
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def test_wait_until_monitor_stops_and_until_returns_early(arm: SimArm) -> None:

@@ -48,6 +48,7 @@ def test_deploy_scripted_wipe_records_and_prints_json(tmp_path: Path) -> None:
     assert rec.wrist.frames[0].shape == (240, 320, 3) and rec.tactile.frames[0].shape == (162, 288, 3)
     saved = json.loads((out / "deploy.json").read_text())
     assert saved["settings"]["task"] == "wipe" and saved["safety"]["max_external_force"] == 60.0
+    assert ep["source_timing"]["count"] >= 3 and ep["source_timing"]["inference_p50_ms"] > 0  # the policy's own
     assert "episode 1/1" in result.stderr  # the live status line
 
 
@@ -107,6 +108,7 @@ def test_deploy_through_the_inference_server() -> None:
         summary = run_deploy(DeployOptions(task="push", server=server.url, duration_s=1.0))
     assert summary["policy"] == "server" and summary["stop_reasons"] == {"done": 1}
     assert summary["latency_ms"]["chunks"] >= 3 and summary["store"] is None
+    assert summary["source_timing"]["count"] >= 3 and summary["source_timing"]["rtt_p50_ms"] > 0
     assert summary["episodes_detail"][0]["success"] in ("full", "partial", "failure")
 
 
@@ -144,14 +146,19 @@ def test_deploy_on_the_real_arm_backend_against_franky_sim(tmp_path: Path) -> No
 
     from .franky_support import franky_sim_server
 
+    asked: list[str] = []
     with franky_sim_server() as sim, InferenceServer(Still(), port=0) as server:
         summary = run_deploy(DeployOptions(task="wipe", robot="fr3", robot_ip=sim.host, blind=True, robot_rt=False,
-                                           server=server.url, duration_s=1.0, out=tmp_path / "run"))
+                                           server=server.url, duration_s=1.0, out=tmp_path / "run",
+                                           scene="lab-table-a"), confirm=asked.append)
+    assert len(asked) == 1 and "press Enter to start episode 1" in asked[0]  # before the homing move
     assert summary["robot"] == "fr3" and summary["stop_reasons"] == {"done": 1}
     assert summary["latency_ms"]["chunks"] >= 3 and summary["latency_ms"]["p50"] > 0  # real time passes
     ep = EpisodeStore(tmp_path / "run" / "rollouts.zarr").episode(0)
     assert ep.meta.provenance["robot"] == "fr3" and ep.meta.provenance["blind"] is True
     assert ep.meta.success is None and len(ep.pose_t) > 50
+    assert ep.meta.scene == "lab-table-a"
+    assert np.asarray(ep.pose[0])[:3, 3] == pytest.approx([0.307, 0.0, 0.46], abs=0.03)  # homed to HOME_Q
 
 
 @pytest.mark.slow
@@ -176,3 +183,77 @@ def test_deploy_a_trained_checkpoint(tmp_path: Path) -> None:
     assert summary["stop_reasons"].keys() <= {"done", "jump", "workspace", "speed", "external_force", "joint_limit"}
     ep = EpisodeStore(tmp_path / "out" / "rollouts.zarr").episode(0)
     assert ep.meta.provenance["step"] == 1 and ep.meta.provenance["checkpoint"].endswith("latest.pt")
+
+
+@pytest.mark.parametrize("args", [["--task", "juggle", "--policy", "scripted"],
+                                  ["--task", "wipe", "--server", "http://x:1"]])
+def test_bad_input_is_refused_before_anything_is_created(tmp_path: Path, args: list[str]) -> None:
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["deploy", *args, "--out", str(out), "-q"])
+    assert result.exit_code == 1, result.output
+    assert "error:" in result.stderr
+    assert not out.exists()
+
+
+def test_a_store_without_episodes_is_removed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(opts: DeployOptions, stack: Any) -> Any:
+        raise DeployError("the policy failed to load")
+
+    monkeypatch.setattr(deploy_cli, "_shared_source", broken)
+    out = tmp_path / "run"
+    with pytest.raises(DeployError, match="failed to load"):
+        run_deploy(DeployOptions(task="push", policy="scripted", out=out))
+    assert not out.exists()
+
+
+def test_a_safety_file_is_validated_and_recorded(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[safety]\nmax_external_forc = 50\n")
+    result = CliRunner().invoke(app, ["deploy", "--policy", "scripted", "--task", "push", "--safety", str(bad),
+                                      "--out", str(tmp_path / "x"), "-q"])
+    assert result.exit_code == 1 and "did you mean 'max_external_force'" in result.stderr
+    assert not (tmp_path / "x").exists()
+    assert deploy_cli.load_safety(None).table_z_limit == 0.005
+    good = tmp_path / "good.toml"
+    good.write_text("table_z_limit = 0.004\nmax_external_force = 55.0\nworkspace_max = [0.8, 0.45, 0.7]\n")
+    cfg = deploy_cli.load_safety(good)
+    assert cfg.table_z_limit == 0.004 and cfg.max_external_force == 55.0 and cfg.workspace_max[2] == 0.7
+
+
+def test_rollouts_train_with_the_default_split(tmp_path: Path) -> None:
+    """Every rollout is its own layout (scene ROBOT-TASK-seedSEED), so `polyumi train` splits the recording by
+    scene as it would a demonstration store; the safety file is recorded in deploy.json."""
+    pytest.importorskip("torch")
+    from polyumi.learning.store import EpisodeStore
+
+    safety = tmp_path / "safety.toml"
+    safety.write_text("[safety]\nmax_external_force = 55.0\n")
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["deploy", "--policy", "scripted", "--task", "push", "--episodes", "2",
+                                      "--duration", "0.5", "--out", str(out), "--seed", "7", "--safety",
+                                      str(safety), "-q"])
+    assert result.exit_code == 0, result.output
+    store = EpisodeStore(out / "rollouts.zarr")
+    assert [store.episode(i).meta.scene for i in range(2)] == ["sim-push-seed7", "sim-push-seed8"]
+    saved = json.loads((out / "deploy.json").read_text())
+    assert saved["safety"]["max_external_force"] == 55.0 and saved["settings"]["safety_file"] == str(safety)
+    train = CliRunner().invoke(app, ["train", "--policy", "vista", "--preset", "tiny", "--dataset",
+                                     str(out / "rollouts.zarr"), "--out", str(tmp_path / "train"),
+                                     "--set", "max_steps=1", "--set", "data.num_workers=0", "--set",
+                                     "data.batch_size=2", "--set", "val_every=0", "--set", "log_every=1",
+                                     "--set", "optim.warmup_steps=1"])
+    assert train.exit_code == 0, train.output
+    assert (tmp_path / "train" / "checkpoints" / "latest.pt").exists()
+
+
+def test_the_real_arm_options_are_validated() -> None:
+    from polyumi.host.sim.scene import HOME_Q
+
+    assert pytest.approx(HOME_Q) == deploy_cli.HOME_Q  # the fr3 default start posture is the twin's
+    with pytest.raises(DeployError, match="--scene names a real arm's layout"):
+        DeployOptions(task="wipe", policy="scripted", scene="lab-a")
+    with pytest.raises(DeployError, match="--home-q: expected 7"):
+        DeployOptions(task="wipe", policy="scripted", home_q=(0.0, 1.0))
+    assert deploy_cli._parse_q("0,-0.7,0,-2.3,0,1.5,0.7")[1] == -0.7
+    with pytest.raises(DeployError, match="--home-q"):
+        deploy_cli._parse_q("a,b")

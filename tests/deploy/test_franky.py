@@ -17,7 +17,7 @@ from polyumi.host.deploy.controller import ImpedanceGains
 from polyumi.host.deploy.executor import ChunkExecutor, ExecutorConfig
 from polyumi.host.deploy.loop import DeployConfig, run_episode
 from polyumi.host.deploy.safety import SafetyConfig
-from polyumi.host.deploy.types import Arm, ArmState, Gripper, SensorFrame, StopReason, Trajectory
+from polyumi.host.deploy.types import Arm, ArmState, Gripper, SensorFrame, StateMonitor, StopReason, Trajectory
 from polyumi.host.errors import RobotError, SafetyStop
 from polyumi.learning.data.features import ACTION_HORIZON, RATE_HZ, RawObservation, action_chunk
 from polyumi.learning.geometry import axis_angle_matrix, rotation_angle
@@ -26,7 +26,7 @@ pytest.importorskip("franky", reason="the FR3 backend needs franky-control: pip 
 pytest.importorskip("franky_sim", reason="the FR3 tests need franky-sim's simulator: pip install franky-sim")
 
 from polyumi.host.deploy.franka_hand import FrankaHand
-from polyumi.host.deploy.franky_arm import FrankyArm, tracker_gains
+from polyumi.host.deploy.franky_arm import HOME_TOLERANCE_RAD, FrankyArm, tracker_gains
 
 from .franky_support import SimServer, franky_sim_server
 
@@ -40,6 +40,14 @@ def running(arm: FrankyArm) -> bool:
 
 def stopped(arm: FrankyArm) -> StopReason | None:
     return arm.stopped
+
+
+def tripped(arm: FrankyArm) -> StopReason | None:
+    return arm.tripped
+
+
+def current_monitor(arm: FrankyArm) -> StateMonitor | None:
+    return arm.monitor
 
 
 @pytest.fixture(scope="module")
@@ -56,16 +64,20 @@ def arm(server: SimServer) -> Iterator[FrankyArm]:
 
 def test_gains_map_onto_frankys_tracker() -> None:
     ours = ImpedanceGains(translational_stiffness=[800.0, 900.0, 1000.0], rotational_stiffness=50.0,
-                          translational_clip=0.03, rotational_clip=0.25, nullspace_stiffness=5.0)
+                          translational_clip=0.03, rotational_clip=0.25, nullspace_stiffness=5.0,
+                          damping_ratio=1.0, rotational_damping_ratio=1.0)
     g = tracker_gains(ours)
     assert g.stiffness.tolist() == [800.0, 900.0, 1000.0, 50.0, 50.0, 50.0]
-    assert g.damping is None  # ζ = 1: franky tracks the critical 2·sqrt(k) itself
+    assert g.damping is None  # ζ = 1 for both: franky tracks the critical 2·sqrt(k) itself
+    default = tracker_gains(ImpedanceGains())
+    assert default.damping is not None
+    np.testing.assert_allclose(default.damping, ImpedanceGains().damping)  # the vector, ζ per axis group
     assert g.max_delta_tau == pytest.approx(1.0)  # the FR3's 1000 Nm/s = libfranka's 1 Nm per 1 ms cycle
     assert g.translational_error_clip.tolist() == [0.03] * 3
     assert g.rotational_error_clip.tolist() == [0.25] * 3
     assert g.posture_stiffness.tolist() == [5.0] * 7
     np.testing.assert_array_equal(g.posture_damping, ours.nullspace_damping)
-    soft = tracker_gains(ImpedanceGains(damping_ratio=0.7, max_torque_rate=500.0))
+    soft = tracker_gains(ImpedanceGains(damping_ratio=0.7, rotational_damping_ratio=0.7, max_torque_rate=500.0))
     assert soft.damping is not None
     np.testing.assert_allclose(soft.damping, 2 * 0.7 * np.sqrt(soft.stiffness))
     assert soft.max_delta_tau == pytest.approx(0.5)
@@ -141,6 +153,84 @@ def test_monitor_stops_the_arm_and_until_returns_early(arm: FrankyArm) -> None:
     assert calls[0] == 20 and stopped(arm) is StopReason.EXTERNAL_FORCE and not running(arm)
     arm.stop(StopReason.DONE)  # idempotent: the first reason stays
     assert stopped(arm) is StopReason.EXTERNAL_FORCE
+
+
+def test_monitor_runs_in_the_feeder_between_waits(arm: FrankyArm) -> None:
+    """The loop is busy elsewhere (here: a plain sleep, not wait_until) when the monitor trips: the feeder holds
+    the arm at once, and the next command raises SafetyStop."""
+    arm.hold()
+    start = arm.state().tcp_pose
+    direction = np.array([0.0, 1.0, 0.0])
+    trip: list[ArmState] = []
+    calls = [0]
+
+    def monitor(state: ArmState) -> StopReason | None:
+        calls[0] += 1
+        if float((state.tcp_pose[:3, 3] - start[:3, 3]) @ direction) > 0.01:
+            trip.append(state)
+            return StopReason.WORKSPACE
+        return None
+
+    now = arm.now()
+    arm.wait_until(now + 0.05, monitor=monitor)  # installs it; it stays the current monitor after returning
+    assert current_monitor(arm) is monitor and calls[0] > 10
+    target = start.copy()
+    target[:3, 3] += 0.06 * direction  # 6 cm in 0.5 s: it trips at 1 cm, ~0.1 s in, moving at ~0.12 m/s
+    arm.set_trajectory(Trajectory(times=np.array([arm.now() + 0.5]), poses=target[None]))
+    samples: list[ArmState] = []
+    t_end = time.monotonic() + 0.8
+    while time.monotonic() < t_end:  # NOT in wait_until: only the feeder watches the arm
+        samples.append(arm.state())
+        time.sleep(0.005)
+    assert len(trip) == 1 and tripped(arm) is StopReason.WORKSPACE
+    assert running(arm)  # the feeder holds with the tracker; stopping it is the loop's next call
+    trip_t, trip_p = trip[0].t, trip[0].tcp_pose[:3, 3]
+    after = [s for s in samples if s.t > trip_t]
+    beyond = max(float((s.tcp_pose[:3, 3] - trip_p) @ direction) for s in after)
+    rest = next(s.t for s in after if np.linalg.norm(s.tcp_twist[:3]) < 0.01)
+    # Measured at ~0.15 m/s: 5-6 mm past the trip point, at rest after 0.07-0.15 s (the tracker brakes it).
+    assert beyond < 0.01, f"went {beyond * 1e3:.1f} mm past the trip point"
+    assert rest - trip_t < 0.3, f"at rest {rest - trip_t:.3f} s after the trip"
+    assert np.linalg.norm(arm.state().tcp_pose[:3, 3] - trip_p) < 0.01
+    with pytest.raises(SafetyStop, match="monitor stopped the FR3") as info:
+        arm.set_trajectory(Trajectory(times=np.array([arm.now() + 0.5]), poses=target[None]))
+    assert info.value.reason == StopReason.WORKSPACE
+    assert stopped(arm) is StopReason.WORKSPACE and not running(arm)
+    with pytest.raises(SafetyStop):  # sticky until reset()
+        arm.wait_until(arm.now() + 0.1)
+    with pytest.raises(SafetyStop):
+        arm.hold()
+    arm.reset()
+    assert tripped(arm) is None and current_monitor(arm) is None
+    arm.hold()
+    arm.wait_until(arm.now() + 0.05)
+    assert running(arm)
+
+
+def test_home_reaches_a_joint_posture(arm: FrankyArm) -> None:
+    q0 = arm.state().q
+    arm.hold()  # home() ends a running tracker first
+    arm.wait_until(arm.now() + 0.05)
+    goal = q0 + np.array([0.15, 0.0, 0.0, 0.1, 0.0, 0.0, -0.1])
+    t0 = time.monotonic()
+    arm.home(goal)  # the default 10 % speed
+    took = time.monotonic() - t0
+    assert not running(arm)
+    error = float(np.abs(arm.state().q - goal).max())
+    assert error <= HOME_TOLERANCE_RAD, f"{error:.4f} rad from the posture"
+    assert took < 6.0, f"homing took {took:.1f} s"
+    # The tracker restarts on the next command, without reset(), from where homing ended.
+    arm.hold()
+    arm.wait_until(arm.now() + 0.1)
+    assert running(arm) and float(np.abs(arm.state().q - goal).max()) < 0.01  # the hold kept it there
+    arm.home(q0, speed_factor=0.4)  # back, for the next tests
+    assert float(np.abs(arm.state().q - q0).max()) <= HOME_TOLERANCE_RAD
+    with pytest.raises(RobotError, match="outside the FR3 limits"):
+        arm.home(q0 + np.array([0, 0, 0, 3.0, 0, 0, 0]))
+    with pytest.raises(RobotError, match="7 finite"):
+        arm.home(q0[:6])
+    with pytest.raises(RobotError, match="speed_factor"):
+        arm.home(q0, speed_factor=0.0)
 
 
 def test_reflex_becomes_a_robot_error_until_recovered(server: SimServer, arm: FrankyArm) -> None:

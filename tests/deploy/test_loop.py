@@ -7,11 +7,12 @@ the recording.
 
 from __future__ import annotations
 
-import threading
+import logging
+import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
@@ -23,9 +24,12 @@ from polyumi.host.deploy.loop import DeployConfig, EpisodeResult, LoopStatus, ru
 from polyumi.host.deploy.record import RolloutRecorder
 from polyumi.host.deploy.safety import SafetyConfig
 from polyumi.host.deploy.types import Arm, ArmState, SensorFrame, StateMonitor, StopReason, Trajectory
-from polyumi.host.errors import SafetyStop
+from polyumi.host.errors import SafetyStop, TransientInferenceError
 from polyumi.learning.data.features import RawObservation, action_chunk
 from polyumi.learning.geometry import make_pose
+
+if TYPE_CHECKING:
+    from polyumi.host.sim.scene import Scene
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # the TCP pointing down
 START = make_pose(DOWN, [0.45, 0.0, 0.30])
@@ -224,12 +228,87 @@ def test_the_watchdog_holds_then_stops_the_arm() -> None:
     assert src.futures[0].cancelled()  # the request is given up
 
 
-def test_the_watchdog_stops_a_blocking_run_too() -> None:
+def test_a_hung_policy_in_a_blocking_run_ends_on_the_wall_clock_budget(caplog: pytest.LogCaptureFixture) -> None:
+    """Blocking: the robot clock stands still while the policy runs, so the watchdog (robot time) cannot see a
+    hung policy; the wall-clock `inference_timeout_s` ends it, logged at WARNING."""
     arm = FakeArm()
-    result = run(arm, NeverSource(), duration=5.0, safety=SafetyConfig(hold_after_s=0.05, stop_after_s=0.1),
-                 blocking=True)
-    assert result.stop_reason is StopReason.STALE_CHUNK
-    assert arm.stopped is StopReason.STALE_CHUNK
+    with caplog.at_level(logging.WARNING):
+        result = run(arm, NeverSource(), duration=5.0, safety=SafetyConfig(hold_after_s=0.05, stop_after_s=0.1),
+                     blocking=True, inference_timeout_s=0.2)
+    assert result.stop_reason is StopReason.INFERENCE and arm.stopped is StopReason.INFERENCE
+    assert "inference_timeout_s 0.2 s" in result.detail and "inference failed" in caplog.text
+    assert result.duration_s == pytest.approx(0.0, abs=1e-9)  # no robot time passed
+
+
+def test_a_slow_policy_in_a_blocking_run_is_not_stale() -> None:
+    """A prediction that takes longer (wall clock) than the watchdog's stop timeout is fine when the robot clock
+    stops meanwhile: no robot time passes while it runs."""
+    class Slow(LinePolicy):
+        def predict(self, obs: RawObservation) -> np.ndarray:
+            time.sleep(0.15)
+            return super().predict(obs)
+
+    arm = FakeArm()
+    src = InProcessSource(Slow())
+    try:
+        result = run(arm, src, duration=0.6, safety=SafetyConfig(hold_after_s=0.05, stop_after_s=0.1),
+                     blocking=True)
+    finally:
+        src.close()
+    assert result.stop_reason is StopReason.DONE, result.detail
+    assert result.holds == 0 and result.latency["max"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_gripper_that_streams_the_widths_is_not_commanded(source: InProcessSource) -> None:
+    """The simulated gripper follows the trajectory's widths at 200 Hz itself (`follows_trajectory`): a 10 Hz
+    `command` from the loop would replace that streaming with steps."""
+    class Streaming(FakeGripper):
+        follows_trajectory = True
+
+    arm = FakeArm()
+    plain, streaming = FakeGripper(), Streaming()
+    for g in (plain, streaming):
+        run_episode(arm, g, FakeSensors(arm), source, ChunkExecutor(ExecutorConfig()), SafetyConfig(),
+                    config=DeployConfig(duration_s=0.5, blocking=True))
+        arm = FakeArm()
+    assert len(plain.commands) >= 5 and streaming.commands == []
+
+
+def test_a_stale_sensor_stream_holds_then_stops_the_arm(source: InProcessSource) -> None:
+    class Freezing(FakeSensors):
+        """Live-sensor-like streams: the tactile stream stops delivering at t = 0.5 s."""
+
+        def ages(self) -> dict[str, float]:
+            t = self.arm.now()
+            return {"wrist": 0.0, "tactile": max(t - 0.5, 0.0)}
+
+    arm = FakeArm()
+    result = run_episode(arm, FakeGripper(), Freezing(arm), source, ChunkExecutor(ExecutorConfig()),
+                         SafetyConfig(sensor_hold_after_s=0.3, sensor_stop_after_s=1.0),
+                         config=DeployConfig(duration_s=5.0, blocking=True))
+    assert result.stop_reason is StopReason.STALE_SENSOR and arm.stopped is StopReason.STALE_SENSOR
+    assert "tactile stream delivered nothing" in result.detail
+    assert result.duration_s == pytest.approx(1.5, abs=0.01)
+    assert arm.holds == 1
+    held = [c[0, 3] for t, c in arm.commands if t > 0.9]
+    assert max(held) - min(held) < 1e-9  # held still from the hold on
+
+
+def test_the_watchdog_holds_then_stops_a_sim_arm(scene: Scene) -> None:
+    """On the MuJoCo FR3: no chunk → hold, then STALE_CHUNK, and the arm stands still afterwards."""
+    from polyumi.host.sim.robot import SimArm
+
+    scene.reset()
+    arm = SimArm(scene)
+    result = run_episode(arm, arm.gripper, FakeSensors(arm), NeverSource(), ChunkExecutor(ExecutorConfig()),
+                         SafetyConfig(hold_after_s=0.3, stop_after_s=0.8), config=DeployConfig(duration_s=3.0))
+    assert result.stop_reason is StopReason.STALE_CHUNK and result.holds == 1
+    assert result.duration_s == pytest.approx(0.8, abs=0.01)
+    before = arm.state().tcp_pose
+    arm.wait_until(arm.now() + 0.2)
+    after = arm.state()
+    assert float(np.linalg.norm(after.tcp_twist[:3])) < 1e-3
+    assert float(np.linalg.norm(after.tcp_pose[:3, 3] - before[:3, 3])) < 1e-4
 
 
 def test_a_late_chunk_after_a_hold_resumes_from_the_held_pose() -> None:
@@ -392,47 +471,53 @@ def test_config_is_validated() -> None:
                     SafetyConfig())
 
 
-def test_sim_arm_with_a_server_delayed_150ms_tracks_without_jumps() -> None:
-    """The MuJoCo FR3, paced to the wall clock, driven through the TCP inference server that sleeps 150 ms
-    before each prediction: the chunks come ~150 ms late, and the TCP still moves smoothly along the line."""
+def test_sim_arm_with_a_server_delayed_150ms_tracks_without_jumps(scene: Scene) -> None:
+    """The MuJoCo FR3 driven through the TCP inference server that sleeps 150 ms before each prediction, with
+    the robot clock stopped while it waits (blocking) and 150 ms injected on the robot clock: deterministic
+    whatever the machine's load. The chunks come 150 ms late, and the TCP still moves smoothly along the line."""
     pytest.importorskip("mujoco")
     from polyumi.host.deploy.client import InferenceClient
     from polyumi.host.deploy.server import InferenceServer
     from polyumi.host.sim.robot import SimArm
-    from polyumi.host.sim.scene import build_scene
 
-    scene = build_scene()
-    arm = SimArm(scene, realtime=True)
+    scene.reset()
+    arm = SimArm(scene)
     start = arm.state().tcp_pose
-    speeds: list[float] = []
-    lateral: list[float] = []
-    times: list[float] = []
-    lock = threading.Lock()
+    samples: list[tuple[float, float, float]] = []  # (t, speed, lateral) every control tick
 
-    class Spy:
-        def __call__(self, s: LoopStatus) -> None:
-            st = arm.state()
-            with lock:
-                speeds.append(float(np.linalg.norm(st.tcp_twist[:3])))
-                lateral.append(float(abs(st.tcp_pose[1, 3] - start[1, 3])))
-                times.append(s.t)
+    def spy(state: ArmState) -> StopReason | None:
+        samples.append((state.t, float(np.linalg.norm(state.tcp_twist[:3])),
+                        float(abs(state.tcp_pose[1, 3] - start[1, 3]))))
+        return None
 
     with InferenceServer(LinePolicy(speed=0.08), port=0, delay_s=0.15) as server:
         client = InferenceClient(server.url, timeout_s=2.0)
+        original = arm.wait_until
+
+        def wait_until(t: float, *, monitor: StateMonitor | None = None,
+                       until: Callable[[], bool] | None = None) -> None:
+            def both(s: ArmState) -> StopReason | None:
+                spy(s)
+                return monitor(s) if monitor is not None else None
+            original(t, monitor=both, until=until)
+
+        arm.wait_until = wait_until  # type: ignore[method-assign]
         try:
             result = run_episode(arm, arm.gripper, FakeSensors(arm), client, ChunkExecutor(ExecutorConfig()),
-                                 SafetyConfig(), on_status=Spy(), config=DeployConfig(duration_s=2.0))
+                                 SafetyConfig(), config=DeployConfig(duration_s=2.0, blocking=True, latency_s=0.15))
+            timing = client.timing_stats()
         finally:
             client.close()
     assert result.stop_reason is StopReason.DONE, result.detail
-    # 150 ms of wall clock on the robot clock (a loaded machine paces the simulation slower than real time, which
-    # shortens it; the deterministic skip counts are the fake arm's test above)
-    assert result.latency["median"] >= 0.075
+    assert result.latency["median"] == pytest.approx(0.15, abs=0.01)  # on the robot clock: exactly the injection
+    assert result.latency["max"] == pytest.approx(0.15, abs=0.01)
+    assert (timing["rtt_p50_ms"] or 0.0) >= 150.0  # the server really slept (wall clock)
     moved = arm.state().tcp_pose[0, 3] - start[0, 3]
-    assert 0.08 < moved < 0.18
-    assert max(speeds) < 0.08 * 2.0  # the late first chunk: a catch-up from rest, within the speed limit
-    assert max(v for v, t in zip(speeds, times, strict=True) if t > 0.5) < 0.08 * 1.6  # no jump at the switches
-    assert max(lateral) < 0.01
+    assert 0.10 < moved < 0.17  # 0.08 m/s for 2 s, less the late start
+    t, v, lat = (np.array(x) for x in zip(*samples, strict=True))
+    assert v.max() < 0.25 * 1.1  # the late first chunk: a catch-up from rest, within the interpolator's limit
+    assert v[t > 0.6].max() < 0.08 * 1.5  # then no jump at the chunk switches
+    assert lat.max() < 0.01
 
 
 def test_deadlines_inside_a_control_tick_do_not_stall_the_loop(source: InProcessSource) -> None:
@@ -454,3 +539,70 @@ def test_an_unexpected_error_stops_the_arm_and_propagates(source: InProcessSourc
     with pytest.raises(ValueError, match="a bug"):
         run(arm, source, duration=1.0, on_status=broken, blocking=True)
     assert arm.stopped is StopReason.ROBOT_ERROR
+
+
+def test_a_request_that_ends_without_a_chunk_is_logged_at_warning(caplog: pytest.LogCaptureFixture) -> None:
+    class Cancelled(NeverSource):
+        def submit(self, obs: RawObservation) -> Future[np.ndarray]:
+            f = super().submit(obs)
+            f.cancel()
+            return f
+
+    arm = FakeArm()
+    with caplog.at_level(logging.WARNING):
+        result = run(arm, Cancelled(), duration=1.0)
+    assert result.stop_reason is StopReason.INFERENCE and "without a chunk" in result.detail
+    assert any(r.levelno == logging.WARNING and "without a chunk" in r.getMessage() for r in caplog.records)
+
+
+def test_a_transient_inference_failure_skips_one_chunk_and_the_episode_goes_on() -> None:
+    """A request that timed out (TransientInferenceError: the client reconnects) is not the end: the loop keeps
+    the current plan, asks again, and the episode runs to its end."""
+
+    class Flaky:
+        def __init__(self) -> None:
+            self.inner = InProcessSource(LinePolicy())
+            self.calls = 0
+
+        def submit(self, obs: RawObservation) -> Future[np.ndarray]:
+            self.calls += 1
+            if self.calls == 3:
+                f: Future[np.ndarray] = Future()
+                f.set_exception(TransientInferenceError("no reply within 2 s"))
+                return f
+            return self.inner.submit(obs)
+
+        def reset(self, seed: int | None = None) -> None:
+            self.inner.reset(seed)
+
+    arm = FakeArm()
+    src = Flaky()
+    try:
+        result = run(arm, src, duration=2.0, blocking=True)
+    finally:
+        src.inner.close()
+    assert result.stop_reason is StopReason.DONE
+    assert result.extra["transient_inference_failures"] == 1
+    assert src.calls >= 6  # it asked again after the failure
+    assert max_step(arm) < 0.1 * arm.dt * 1.5  # no jump from the skipped chunk
+
+
+def test_a_trip_raised_by_set_trajectory_is_a_result_not_a_crash(source: InProcessSource) -> None:
+    """FrankyArm's feeder thread monitors between the loop's waits, and its trip surfaces from the next
+    set_trajectory / hold as SafetyStop: the episode ends with that reason and the arm stopped."""
+
+    class TrippingArm(FakeArm):
+        calls = 0
+
+        def set_trajectory(self, trajectory: Trajectory) -> None:
+            self.calls += 1
+            if self.calls == 4:
+                self.stop(StopReason.EXTERNAL_FORCE)
+                raise SafetyStop(StopReason.EXTERNAL_FORCE.value, "external force 71 N for 20 ms")
+            super().set_trajectory(trajectory)
+
+    arm = TrippingArm()
+    result = run(arm, source, duration=2.0, blocking=True)
+    assert result.stop_reason is StopReason.EXTERNAL_FORCE
+    assert "71 N" in result.detail
+    assert arm.stopped is StopReason.EXTERNAL_FORCE

@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 from polyumi.host.deploy import wire
 from polyumi.host.deploy.client import ChunkSource, InferenceClient, InProcessSource, parse_url
 from polyumi.host.deploy.server import InferenceServer, serve_cmd
-from polyumi.host.errors import InferenceError, ServerUnavailable
+from polyumi.host.errors import InferenceError, ServerUnavailable, TransientInferenceError
 from polyumi.learning.data.features import AUDIO_SAMPLES, RawObservation
 
 
@@ -83,7 +83,7 @@ def server(policy: FakePolicy) -> Iterator[InferenceServer]:
 @pytest.mark.parametrize("array", [
     np.arange(24, dtype=np.float32).reshape(2, 3, 4),
     np.linspace(0, 1, 7),
-    np.arange(12, dtype=">f8").reshape(3, 4),  # big-endian survives as such
+    np.arange(12, dtype=">f8").reshape(3, 4),  # big-endian: arrives in native order (test below)
     np.array([True, False, True]),
     np.arange(6, dtype=np.uint8).reshape(2, 3),
     np.arange(-3, 3, dtype=np.int64),
@@ -96,7 +96,8 @@ def server(policy: FakePolicy) -> Iterator[InferenceServer]:
 def test_arrays_round_trip(array: np.ndarray) -> None:
     back = wire.unpackb(wire.packb({"a": array, "list": [array]}))
     for got in (back["a"], back["list"][0]):
-        assert isinstance(got, np.ndarray) and got.dtype == array.dtype and got.shape == array.shape
+        assert isinstance(got, np.ndarray) and got.dtype == array.dtype.newbyteorder("=")
+        assert got.shape == array.shape and got.dtype.isnative
         np.testing.assert_array_equal(got, array)
         assert got.flags.writeable and got.flags.c_contiguous
 
@@ -114,7 +115,7 @@ def test_any_numeric_array_round_trips_through_a_split_stream(array: np.ndarray,
     cut = min(cut, len(stream))
     (frame,) = dec.feed(stream[:cut]) + dec.feed(stream[cut:])
     got = wire.unpackb(frame)["a"]
-    assert got.dtype == array.dtype and got.shape == array.shape
+    assert got.dtype == array.dtype.newbyteorder("=") and got.shape == array.shape
     np.testing.assert_array_equal(got, array)
 
 
@@ -127,7 +128,8 @@ def test_scalars_and_plain_values() -> None:
 
 @pytest.mark.parametrize("bad", [np.array([object(), 1], dtype=object), np.array(["a", "b"]),
                                  np.zeros(2, dtype=[("x", "<f4"), ("y", "<i4")]),
-                                 np.array(["2026-01-01"], dtype="datetime64[D]")], ids=str)
+                                 np.array(["2026-01-01"], dtype="datetime64[D]")],
+                         ids=["object", "unicode", "structured", "datetime"])
 def test_refused_arrays_on_encode(bad: np.ndarray) -> None:
     with pytest.raises(InferenceError, match="cannot travel"):
         wire.packb({"x": bad})
@@ -150,6 +152,37 @@ def test_refused_on_decode() -> None:
         wire.unpackb(wire.packb({"a": 1})[:-1])
     with pytest.raises(InferenceError, match="cannot send a"):
         wire.packb({"x": object()})
+
+
+def _ext(header: list[object]) -> bytes:
+    out: bytes = msgpack.packb({"x": msgpack.ExtType(wire.ARRAY_EXT, msgpack.packb(header))})
+    return out
+
+
+@pytest.mark.parametrize("dtype", [">f4", ">f8", ">i4", ">u2", ">c8", "<f4"])
+def test_decoded_arrays_are_native(dtype: str) -> None:
+    """A big-endian peer's array reaches the policy in this machine's byte order (torch.from_numpy refuses
+    anything else), with the same values."""
+    array = np.arange(12).astype(dtype).reshape(3, 4)
+    got = wire.unpackb(wire.packb({"x": array}))["x"]
+    assert got.dtype.isnative and got.dtype == np.dtype(dtype).newbyteorder("=")
+    np.testing.assert_array_equal(got, array)
+    assert got.flags.writeable and got.flags.c_contiguous
+
+
+def test_array_headers_are_checked_against_the_frame_limit() -> None:
+    """A header announcing more bytes than a frame can hold is refused as such before numpy sees it (2**40 ×
+    2**40 elements used to wrap around int64 to 0 bytes and fail only in reshape)."""
+    with pytest.raises(InferenceError, match="over the limit"):
+        wire.unpackb(_ext(["<f8", [2**40, 2**40], b""]))
+    with pytest.raises(InferenceError, match="over the limit"):
+        wire.unpackb(_ext(["<f4", [2**62, 4], b""]))
+    raw = np.zeros((16, 10), "<f8").tobytes()  # 1280 bytes: fine by default, not under a 1000-byte limit
+    assert wire.unpackb(_ext(["<f8", [16, 10], raw]))["x"].shape == (16, 10)
+    with pytest.raises(InferenceError, match="1280 bytes, over the limit of 1000"):
+        wire.unpackb(_ext(["<f8", [16, 10], raw]), max_frame=1000)
+    with pytest.raises(InferenceError, match="malformed array"):
+        wire.unpackb(_ext(["<f8", [1] * 40, b"\x00" * 8]))  # more dimensions than numpy takes
 
 
 def test_frames_split_anywhere() -> None:
@@ -315,18 +348,208 @@ def test_no_server_is_unavailable() -> None:
     assert time.perf_counter() - t0 < 2.0
 
 
-def test_timeout_and_latency_injection(policy: FakePolicy) -> None:
-    with InferenceServer(policy, port=0, delay_s=0.15) as srv:
-        with InferenceClient(srv.url, timeout_s=5.0) as client:
-            client.submit(make_obs()).result(timeout=5)
-            t = client.timings[-1]
-            assert t.server_ms >= 150 and t.rtt_ms >= 150 and t.inference_ms < 100
-        with InferenceClient(srv.url, timeout_s=0.05, retries=0) as client:
-            with pytest.raises(InferenceError, match="no reply within") as info:
+def test_latency_injection(policy: FakePolicy) -> None:
+    with InferenceServer(policy, port=0, delay_s=0.15) as srv, InferenceClient(srv.url, timeout_s=5.0) as client:
+        client.submit(make_obs()).result(timeout=5)
+        t = client.timings[-1]
+        assert t.server_ms >= 150 and t.rtt_ms >= 150 and t.inference_ms < 100
+
+# -- robustness: timeouts, deadlines, close, hung policies -------------------------------------------------
+def test_a_timeout_is_transient_and_the_next_request_reconnects(policy: FakePolicy) -> None:
+    """One slow reply fails that request with TransientInferenceError (the loop skips the chunk; its watchdog
+    decides), drops the connection so the late reply is never read as the next one's, and the next submit
+    reconnects. Only `retries + 1` timeouts in a row mean the server is gone."""
+    with InferenceServer(policy, port=0, delay_s=0.4) as srv, \
+            InferenceClient(srv.url, timeout_s=0.1, retries=2, resize_images=False) as client:
+        with pytest.raises(TransientInferenceError, match=r"no reply within 0\.1 s"):
+            client.submit(make_obs(1)).result(timeout=5)
+        assert client.timeouts == 1 and client._sock is None
+        srv.delay_s, client.timeout_s = 0.0, 10.0  # (generous: the test machine may be busy)
+        time.sleep(0.4)  # the late reply to obs 1 is sent into the dropped connection
+        obs = make_obs(2)
+        np.testing.assert_array_equal(client.submit(obs).result(timeout=15), expected(policy, obs))
+        assert client.reconnects == 1
+        srv.delay_s, client.timeout_s = 0.4, 0.1
+        errors = []
+        for k in range(3):
+            with pytest.raises(InferenceError) as info:
+                client.submit(make_obs(k)).result(timeout=5)
+            errors.append(type(info.value))
+        assert errors == [TransientInferenceError, TransientInferenceError, ServerUnavailable]
+        stats = client.timing_stats()
+        assert stats["timeouts"] == 4 and stats["failures"] == 4 and stats["count"] == 1
+
+
+def _trickle_server(stop: threading.Event) -> tuple[socket.socket, threading.Thread]:
+    """A peer that reads one request, then sends a valid reply one byte every 20 ms (~15 s in all)."""
+    listener = socket.create_server(("127.0.0.1", 0))
+
+    def run() -> None:
+        conn, _ = listener.accept()
+        with conn:
+            request = wire.recv_message(conn)
+            frame = wire.encode_frame(wire.packb({"id": request["id"], "chunk": np.zeros((16, 10), np.float32)}))
+            for i in range(len(frame)):
+                if stop.wait(0.02):
+                    return
+                try:
+                    conn.sendall(frame[i:i + 1])
+                except OSError:
+                    return
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return listener, thread
+
+
+def test_the_deadline_covers_the_whole_reply() -> None:
+    """A server that trickles its reply (each recv well within timeout_s) still times out at timeout_s."""
+    stop = threading.Event()
+    listener, thread = _trickle_server(stop)
+    port = listener.getsockname()[1]
+    try:
+        with InferenceClient(f"tcp://127.0.0.1:{port}", timeout_s=0.3, resize_images=False) as client:
+            t0 = time.perf_counter()
+            with pytest.raises(TransientInferenceError, match=r"no reply within 0\.3 s"):
                 client.submit(make_obs()).result(timeout=5)
-            assert not isinstance(info.value, ServerUnavailable)
-            time.sleep(0.15)
-            assert client.health()["ok"]  # a fresh connection after the dropped one
+            assert 0.25 < time.perf_counter() - t0 < 2.0
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        listener.close()
+
+
+def test_close_does_not_wait_for_a_silent_server() -> None:
+    """close() returns at once while a request waits on a server that never answers; the Future then fails."""
+    listener = socket.create_server(("127.0.0.1", 0))  # connections complete in the backlog; nobody answers
+    try:
+        client = InferenceClient(f"tcp://127.0.0.1:{listener.getsockname()[1]}", timeout_s=10.0,
+                                 resize_images=False)
+        fut = client.submit(make_obs())
+        time.sleep(0.2)
+        assert not fut.done()
+        t0 = time.perf_counter()
+        client.close()
+        assert time.perf_counter() - t0 < 1.0
+        with pytest.raises(InferenceError, match="closed"):
+            fut.result(timeout=1.0)
+    finally:
+        listener.close()
+
+
+def test_close_does_not_wait_for_the_reconnection_budget() -> None:
+    """With the server gone and long backoffs (5 retries, 1 s each), close() still returns at once."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    client = InferenceClient(f"tcp://127.0.0.1:{port}", timeout_s=2.0, retries=5, backoff_s=1.0,
+                             backoff_max_s=1.0, resize_images=False)
+    fut = client.submit(make_obs())
+    time.sleep(0.2)
+    t0 = time.perf_counter()
+    client.close()
+    assert time.perf_counter() - t0 < 1.0
+    with pytest.raises(InferenceError, match="closed"):
+        fut.result(timeout=1.0)
+
+
+def test_close_interrupts_a_connect_to_a_host_that_does_not_answer() -> None:
+    """A connect that hangs (here: a listener whose accept queue is full, so SYNs go unanswered) ends with
+    close() — not after timeout_s."""
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(0)
+    port = listener.getsockname()[1]
+    fillers = []
+    for _ in range(2):  # Linux queues backlog + 1 connections
+        f = socket.socket()
+        f.setblocking(False)
+        f.connect_ex(("127.0.0.1", port))
+        fillers.append(f)
+    time.sleep(0.1)
+    probe = socket.socket()
+    probe.settimeout(0.3)
+    try:
+        probe.connect(("127.0.0.1", port))
+        hangs = False
+    except TimeoutError:
+        hangs = True
+    finally:
+        probe.close()
+    try:
+        if not hangs:
+            pytest.skip("this kernel completes connections beyond the backlog; no hanging connect to test")
+        client = InferenceClient(f"tcp://127.0.0.1:{port}", timeout_s=10.0, resize_images=False)
+        fut = client.submit(make_obs())
+        time.sleep(0.2)
+        assert not fut.done()
+        t0 = time.perf_counter()
+        client.close()
+        with pytest.raises(InferenceError, match="closed"):
+            fut.result(timeout=1.0)
+        assert time.perf_counter() - t0 < 1.0
+    finally:
+        for f in fillers:
+            f.close()
+        listener.close()
+
+
+class HungPolicy(FakePolicy):
+    """predict blocks until `release` is set."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.release = threading.Event()
+
+    def predict(self, obs: RawObservation) -> np.ndarray:
+        self.release.wait(10)
+        return super().predict(obs)
+
+
+def test_in_process_reset_and_close_do_not_hang_behind_a_hung_policy() -> None:
+    policy = HungPolicy()
+    source = InProcessSource(policy, reset_timeout_s=0.2)
+    try:
+        fut = source.submit(make_obs())
+        t0 = time.perf_counter()
+        with pytest.raises(InferenceError, match=r"reset waited 0\.2 s"):
+            source.reset(3)
+        assert time.perf_counter() - t0 < 1.0 and policy.seed == 0
+        t0 = time.perf_counter()
+        source.close()
+        assert time.perf_counter() - t0 < 0.5
+        with pytest.raises(InferenceError, match="closed"):
+            source.submit(make_obs())
+    finally:
+        policy.release.set()
+    assert fut.result(timeout=5).shape == (16, 10)  # the prediction itself still finished
+
+
+def test_timing_stats() -> None:
+    """Both sources report the policy's own time per prediction (what the deploy JSON shows for a blocking
+    simulation, whose robot-clock latency is ~0); the client adds server time and the round trip."""
+    source = InProcessSource(FakePolicy(delay_s=0.02))
+    try:
+        assert source.timing_stats() == {"count": 0, "failures": 0, "inference_p50_ms": None,
+                                         "inference_p95_ms": None, "inference_max_ms": None}
+        for k in range(3):
+            source.submit(make_obs(k)).result(timeout=5)
+        stats = source.timing_stats()
+        assert stats["count"] == 3 and stats["failures"] == 0
+        p50, p95 = stats["inference_p50_ms"], stats["inference_p95_ms"]
+        assert isinstance(p50, float) and isinstance(p95, float) and 20 <= p50 <= p95 < 1000
+    finally:
+        source.close()
+    policy = FakePolicy(delay_s=0.03)
+    with InferenceServer(policy, port=0, delay_s=0.02) as srv, InferenceClient(srv.url, timeout_s=5.0) as client:
+        for k in range(3):
+            client.submit(make_obs(k)).result(timeout=5)
+        stats = client.timing_stats()
+        assert stats["count"] == 3 and stats["failures"] == 0 and stats["timeouts"] == 0
+        inf, server, rtt = stats["inference_p50_ms"], stats["server_p50_ms"], stats["rtt_p50_ms"]
+        assert isinstance(inf, float) and isinstance(server, float) and isinstance(rtt, float)
+        assert 30 <= inf < server and server >= 50 and rtt >= server
+        assert {"rtt_p95_ms", "server_p95_ms", "inference_p95_ms", "network_p50_ms", "reconnects"} <= set(stats)
 
 
 # -- polyumi serve with a real checkpoint ----------------------------------------------------------------------

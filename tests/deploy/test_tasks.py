@@ -84,7 +84,8 @@ def test_layouts_are_drawn_from_the_seed() -> None:
 
 def test_wipe_scene_compiles_and_scores_contact_loss_and_partial() -> None:
     """Scoring as in the paper, driven directly on SimArm: no contact → failure; pressed and wiped half-way
-    → partial (contact kept, ink left); lifted for longer than contact_loss_s before the end → failure."""
+    → partial (contact kept, ink left); lifted for longer than contact_loss_s before the end → failure; and
+    still failure after coming back down and erasing the complete line (a lost contact takes precedence)."""
     from polyumi.host.sim.robot import SimArm
 
     task = WipeTask(0)
@@ -114,7 +115,7 @@ def test_wipe_scene_compiles_and_scores_contact_loss_and_partial() -> None:
                                                       at(half, -0.006)])))
         arm.wait_until(t + 5.6)
         m = task.metrics()
-        assert m["success"] == "partial", m
+        assert m["success"] == "partial" and m["contact_lost"] is False, m
         assert 0.35 <= m["erased_fraction"] <= 0.65, m
         assert m["max_contact_gap_s"] <= task.config.contact_loss_s
         erased = task.erased
@@ -126,6 +127,18 @@ def test_wipe_scene_compiles_and_scores_contact_loss_and_partial() -> None:
         arm.wait_until(t + 0.5 + task.config.contact_loss_s + 0.3)
         m = task.metrics()
         assert m["success"] == "failure" and m["max_contact_gap_s"] > task.config.contact_loss_s, m
+        assert m["contact_lost"] is True
+        # Back down at the half-way point and wipe past the line's end: the line ends erased, yet it failed.
+        past = b + (plan.overshoot_m / float(np.linalg.norm(b - a))) * (b - a)
+        t = arm.now()
+        arm.set_trajectory(Trajectory(times=t + np.array([0.0, 0.8, 1.3, 3.6, 4.0]),
+                                      poses=np.stack([at(half, 0.03), at(half, 0.0), at(half, -0.006),
+                                                      at(past, -0.006), at(past, 0.03)])))
+        arm.wait_until(t + 4.3)
+        m = task.metrics()
+        assert m["erased_fraction"] == 1.0 and m["completed_s"] is not None, m
+        assert m["success"] == "failure" and m["contact_lost"] is True, m
+        assert m["max_contact_gap_s"] > task.config.contact_loss_s
         json.dumps(m)
     finally:
         arm.close()
@@ -156,7 +169,8 @@ def test_wipe_expert_erases_the_line_through_the_loop(wipe_run: tuple[WipeTask, 
     assert result.stop_reason is StopReason.DONE, result.detail
     assert m["erased_fraction"] >= 0.95, m
     assert m["success"] == "full" and m["score"] >= 0.95
-    assert m["max_contact_gap_s"] <= task.config.contact_loss_s  # contact kept along the line
+    assert m["erased_fraction"] >= task.config.full_fraction  # "complete": every segment, ends and edges
+    assert m["contact_lost"] is False and m["max_contact_gap_s"] <= task.config.contact_loss_s  # kept along it
     assert 3.0 < m["mean_normal_force_n"] < 25.0, m  # pressed, below the safety limit
     assert result.duration_s < task.duration_s  # ended by done(), not by the clock
     assert np.all(scene.model.geom_rgba[task._ink_ids[task.erased], 3] == 0.0)
@@ -189,3 +203,31 @@ def test_push_expert_puts_the_block_on_the_goal_through_the_loop() -> None:
         assert result.duration_s < task.duration_s
     finally:
         arm.close()
+
+
+def test_push_scores_a_tipped_block_as_failure_even_if_it_ends_on_the_goal() -> None:
+    """The push task's precedence, with a synthetic block history: on the goal → full; tipped over once, then
+    set back upright on the goal → failure (a failure event during the task overrides the end state)."""
+    import mujoco
+
+    task = PushTask(4)
+    scene = build_scene(fixtures=task.fixtures())
+    task.bind(scene)
+    q = scene.data.qpos[task._qadr: task._qadr + 7]
+    h = task.config.block_half
+
+    def hold(xy: np.ndarray, quat: list[float]) -> None:
+        q[:] = [xy[0], xy[1], h, *quat]
+        mujoco.mj_forward(scene.model, scene.data)
+        for _ in range(task.config.check_every):
+            task.on_step(scene)
+
+    assert task.success() == "failure"  # untouched: still at its initial distance
+    hold(task.goal_xy, [1.0, 0.0, 0.0, 0.0])
+    assert task.success() == "full" and task.metrics()["tipped"] is False
+    tip = math.radians(60.0)
+    hold(task.goal_xy, [math.cos(tip / 2), math.sin(tip / 2), 0.0, 0.0])
+    hold(task.goal_xy, [1.0, 0.0, 0.0, 0.0])
+    m = task.metrics()
+    assert m["success"] == "failure" and m["tipped"] is True and m["distance_m"] < 1e-6, m
+    assert m["tilt_rad"] < 1e-6 < m["max_tilt_rad"]
