@@ -223,6 +223,14 @@ class ScriptedExpert:
 
 
 # ------------------------------------------------------------------------------------------------- wiping
+def _check_plan(plan: object, kind: str, names: tuple[str, ...]) -> None:
+    """A plan's distances and durations are finite and >= 0, its speeds > 0 (DeployError naming the field)."""
+    for name in names:
+        value = getattr(plan, name)
+        if not np.isfinite(value) or value < 0 or (name.endswith("speed") and value == 0):
+            raise DeployError(f"{kind} plan {name}: expected a finite value >= 0 (speeds > 0), got {value}")
+
+
 @dataclass(frozen=True)
 class WipePlan:
     """What the wiping expert knows (privileged): the line and how the eraser sits on the TCP."""
@@ -241,11 +249,8 @@ class WipePlan:
     settle_s: float = 0.5  # press ramp at the start of the line
 
     def __post_init__(self) -> None:
-        for name in ("press_m", "overshoot_m", "hover_m", "approach_speed", "descend_speed", "wipe_speed",
-                     "settle_s", "width_m"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0 or (name.endswith("speed") and value == 0):
-                raise DeployError(f"wipe plan {name}: expected a finite value >= 0 (speeds > 0), got {value}")
+        _check_plan(self, "wipe", ("press_m", "overshoot_m", "hover_m", "approach_speed", "descend_speed",
+                                   "wipe_speed", "settle_s", "width_m"))
 
 
 def wipe_keyframes(p: WipePlan, pose: FloatArray, width: float) -> list[Keyframe]:
@@ -297,11 +302,8 @@ class PushPlan:
     retreat_m: float = 0.03
 
     def __post_init__(self) -> None:
-        for name in ("contact_offset_m", "standoff_m", "hover_m", "approach_speed", "descend_speed",
-                     "push_speed", "retreat_m", "width_m"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0 or (name.endswith("speed") and value == 0):
-                raise DeployError(f"push plan {name}: expected a finite value >= 0 (speeds > 0), got {value}")
+        _check_plan(self, "push", ("contact_offset_m", "standoff_m", "hover_m", "approach_speed", "descend_speed",
+                                   "push_speed", "retreat_m", "width_m"))
 
 
 def push_keyframes(p: PushPlan, pose: FloatArray, width: float) -> list[Keyframe]:
