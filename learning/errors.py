@@ -10,6 +10,9 @@
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
+
 
 class LearningError(Exception):
     """Base of every error the learning stack raises on purpose."""
@@ -33,3 +36,11 @@ class ConfigError(LearningError):
 
 class CheckpointError(LearningError):
     """A run folder or checkpoint is missing, incomplete or does not fit this code."""
+
+
+def unknown_key_message(full: str, key: str, known: Iterable[str]) -> str:
+    """The message for a config key nobody reads: the closest known one (a typo is the usual cause), then all."""
+    names = sorted(known)
+    close = difflib.get_close_matches(key, names, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return f"{full}: unknown key{hint} (known here: {', '.join(names)})"

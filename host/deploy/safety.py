@@ -32,6 +32,7 @@ import numpy as np
 
 from polyumi.host.deploy.types import ArmState, StopReason, Trajectory
 from polyumi.host.errors import DeployError, SafetyStop
+from polyumi.learning.errors import unknown_key_message
 from polyumi.learning.geometry import pose_inverse, rotation_angle
 
 if TYPE_CHECKING:
@@ -141,14 +142,10 @@ class SafetyConfig:
     @classmethod
     def from_mapping(cls, values: dict[str, Any], source: str = "safety") -> SafetyConfig:
         """A config from a TOML table (`--safety FILE.toml`): the field names, unknown keys refused."""
-        import difflib
-
         names = [f.name for f in fields(cls)]
         for key in values:
             if key not in names:
-                close = difflib.get_close_matches(key, names, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise DeployError(f"{source}: unknown key {key!r}{hint}; expected some of {', '.join(names)}")
+                raise DeployError(unknown_key_message(f"{source}: {key}", key, names))
         try:
             kwargs: dict[str, Any] = {k: (np.asarray(v, dtype=np.float64) if k in ("workspace_min", "workspace_max",
                                                                                    "ee_points") else float(v))

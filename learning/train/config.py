@@ -14,7 +14,6 @@ every key with its default.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import tomllib
 import types
@@ -25,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from polyumi.learning.data.dataset import DatasetConfig
-from polyumi.learning.errors import ConfigError
+from polyumi.learning.errors import ConfigError, unknown_key_message
 
 #: Keys the dataset and the model config share (the model's value is what the dataset must produce).
 SHARED_KEYS = ("image_size", "history", "action_horizon")
@@ -242,19 +241,12 @@ def from_dict(cls: type[_T], values: Mapping[str, Any], *, prefix: str = "") -> 
     kwargs: dict[str, Any] = {}
     for key, value in values.items():
         if key not in names:
-            raise ConfigError(_unknown(f"{prefix}{key}", key, names))
+            raise ConfigError(unknown_key_message(f"{prefix}{key}", key, names))
         kwargs[key] = _coerce(value, hints[key], f"{prefix}{key}")
     try:
         return cls(**kwargs)
     except TypeError as exc:
         raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: {exc}") from exc
-
-
-def _unknown(full: str, key: str, known: Iterable[str]) -> str:
-    known = sorted(known)
-    close = difflib.get_close_matches(key, known, n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return f"{full}: unknown key{hint} (known here: {', '.join(known)})"
 
 
 # Loading: TOML file + --set overrides -> resolved TrainConfig.
@@ -304,7 +296,7 @@ def resolve_config(raw: Mapping[str, Any]) -> TrainConfig:
     top = [f.name for f in dataclasses.fields(TrainConfig)]
     for key in raw:
         if key not in top:
-            raise ConfigError(_unknown(key, key, top))
+            raise ConfigError(unknown_key_message(key, key, top))
     model_raw = raw.get("model", {})
     data_raw = raw.get("data", {})
     if not isinstance(model_raw, dict):
