@@ -21,16 +21,18 @@ def until(check: Callable[[], bool], timeout: float, interval: float = 0.02) -> 
     return check()
 
 
-def sim_recorder(data_dir: Path, frames: list[bytes]) -> Recorder:
-    """A recorder without MCU or GoPro, on the in-process camera (cycling `frames`) and microphone."""
+def sim_recorder(data_dir: Path, frames: list[bytes], camera_buffers: int | None = None) -> Recorder:
+    """A recorder without MCU or GoPro, on the in-process camera (cycling `frames`) and microphone;
+    `camera_buffers` sets how many late frames the simulated sensor holds before it drops one."""
     from polyumi.daemon.config import DaemonConfig, with_overrides
     from polyumi.daemon.devices.audio import AudioConfig
     from polyumi.daemon.devices.camera import CameraConfig
     from polyumi.daemon.recorder import Recorder
     from polyumi.daemon.sim.audio import SimAudioSource
-    from polyumi.daemon.sim.camera import SimTactileCamera
+    from polyumi.daemon.sim.camera import BUFFERS, SimTactileCamera
 
     config = with_overrides(DaemonConfig(), storage={"data_dir": data_dir, "min_free_mb": 1, "stop_free_mb": 0},
                             gopro={"enabled": False})
-    return Recorder(config, None, SimTactileCamera(CameraConfig(warmup_s=0.2), frames=frames),
+    return Recorder(config, None, SimTactileCamera(CameraConfig(warmup_s=0.2), frames=frames,
+                                                     buffers=camera_buffers or BUFFERS),
                     SimAudioSource(AudioConfig()))

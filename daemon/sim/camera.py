@@ -44,7 +44,7 @@ MAX_EXPOSURE_US = 40_000
 COLOUR_GAINS = (1.62, 1.88)  # (red, blue), what AWB settles on for the white LED
 TINT_BGR = (0.96, 1.0, 1.04)  # the membrane's colour under the LED, relative to its brightness
 MAX_BLOBS = 3
-BUFFERS = 4  # frames the simulated sensor can hold while the thread is late
+BUFFERS = 4  # frames the simulated sensor can hold while the thread is late (the default)
 BLOB_SPAWN_MEAN_S = 1.5
 
 
@@ -66,7 +66,10 @@ class SimTactileCamera:
     """Simulated `TactileCamera`: paced JPEG frames whose brightness follows ambient light and LED duty."""
 
     def __init__(self, config: CameraConfig, clock_ns: Callable[[], int] = time.monotonic_ns, seed: int = 0,
-                 frames: list[bytes] | None = None, ambient_step_mean_s: float = 30.0) -> None:
+                 frames: list[bytes] | None = None, ambient_step_mean_s: float = 30.0,
+                 buffers: int = BUFFERS) -> None:
+        if buffers < 1:
+            raise CameraError(f"buffers must be >= 1, got {buffers}")
         if frames is not None and (not frames or not all(isinstance(f, bytes) and f for f in frames)):
             raise CameraError("frames must be a non-empty list of JPEG byte strings")
         self.config = config
@@ -74,6 +77,7 @@ class SimTactileCamera:
         self._seed = seed
         self._frames = frames
         self._ambient_step_mean_s = ambient_step_mean_s
+        self._buffers = buffers
         self._lock = threading.Lock()
         self._opened = False
         self._thread: threading.Thread | None = None
@@ -195,9 +199,9 @@ class SimTactileCamera:
                     logger.exception("tactile frame callback failed for frame %d", k)
             k += 1
             # Frames already exposed wait in the sensor's buffers and go out back to back; only when
-            # all BUFFERS are full does the sensor lose frames (as libcamera does).
+            # all the buffers are full does the sensor lose frames (as libcamera does).
             behind = (self._clock_ns() - (t0 + (k + 1) * period_ns)) // period_ns
-            if behind >= BUFFERS:
+            if behind >= self._buffers:
                 logger.debug("simulated tactile camera %d frame(s) behind; dropping them", behind)
                 k += behind
 

@@ -135,10 +135,15 @@ class AudioCNN(nn.Module):
     """(B, 3, 128, 48) normalized log-mel + deltas -> (B, 4*width, *grid); the default grid (16, 6) = 96 tokens.
 
     Three stride-2 stages give stride 8 (128x48 -> 16x6); an adaptive average pool then makes any other grid.
+    `stride` 2 on the first conv halves the resolution before any stage: on a CPU the full-resolution first
+    layers are most of the cost, and a coarse grid (the tiny preset's 8x3) does not need them.
     """
 
-    def __init__(self, in_ch: int = 3, width: int = 64, grid: tuple[int, int] = (16, 6), norm: str = "group") -> None:
+    def __init__(self, in_ch: int = 3, width: int = 64, grid: tuple[int, int] = (16, 6), norm: str = "group",
+                 stride: int = 1) -> None:
         super().__init__()
+        if stride not in (1, 2):
+            raise ConfigError(f"audio stride: expected 1 or 2, got {stride}")
         if width <= 0 or width % 8:
             raise ConfigError(f"audio width: expected a positive multiple of 8, got {width}")
         if len(grid) != 2 or min(grid) <= 0:
@@ -146,7 +151,7 @@ class AudioCNN(nn.Module):
         self.grid = (int(grid[0]), int(grid[1]))
         chans = (width, width, 2 * width, 4 * width)
         blocks: list[nn.Module] = [
-            nn.Conv2d(in_ch, chans[0], 3, padding=1, bias=False),
+            nn.Conv2d(in_ch, chans[0], 3, stride=stride, padding=1, bias=False),
             norm2d(norm, chans[0]),
             nn.GELU(),
         ]

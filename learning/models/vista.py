@@ -50,6 +50,7 @@ class VistaConfig:
     stem_norm: str = "group"
     audio_width: int = 64
     audio_grid: tuple[int, int] = (16, 6)
+    audio_stride: int = 1  # of the audio stem's first conv: 2 makes it ~4x cheaper (the tiny CPU preset)
     flow_steps: int = 10
     time_distribution: str = "beta"
     dropout: float = 0.0
@@ -59,7 +60,7 @@ class VistaConfig:
         self.audio_grid = tuple(int(v) for v in self.audio_grid)  # type: ignore[assignment]
         self.masked_modalities = tuple(self.masked_modalities)
         for name in ("d_model", "fusion_layers", "fusion_heads", "dit_layers", "dit_heads", "image_size",
-                     "history", "action_horizon", "action_dim", "state_dim", "flow_steps"):
+                     "history", "action_horizon", "action_dim", "state_dim", "flow_steps", "audio_stride"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ConfigError(f"model.{name}: expected a positive int, got {value!r}")
@@ -100,6 +101,7 @@ class VistaConfig:
         base: dict[str, object] = {
             "d_model": 64, "fusion_layers": 2, "fusion_heads": 4, "dit_layers": 2, "dit_heads": 4,
             "mlp_ratio": 2.0, "image_size": 64, "stem_width": 16, "audio_width": 16, "audio_grid": (8, 3),
+            "audio_stride": 2,
         }
         base.update(overrides)
         return cls(**base)  # type: ignore[arg-type]
@@ -140,7 +142,7 @@ class Vista(PolicyModel):
         # Encoders (the "encoder" parameter group).
         self.wrist_stem = ResNet18(3, c.stem_width, c.stem_norm)
         self.tactile_stem = ResNet18(3, c.stem_width, c.stem_norm)
-        self.audio_stem = AudioCNN(3, c.audio_width, c.audio_grid, c.stem_norm)
+        self.audio_stem = AudioCNN(3, c.audio_width, c.audio_grid, c.stem_norm, stride=c.audio_stride)
         self.state_mlp = StateMLP(c.state_dim, d)
         # Token projections and embeddings.
         self.wrist_proj = nn.Linear(self.wrist_stem.out_channels, d)

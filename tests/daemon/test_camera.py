@@ -103,19 +103,19 @@ def test_sim_paces_20_fps_without_drift(sim: Callable[..., SimTactileCamera]) ->
     time.sleep(5.2 - (time.monotonic_ns() - t_start) / 1e9)
     cam.stop()
     frames = out.frames
-    first = frames[0].received_ns
-    in_5_s = [f for f in frames if f.received_ns < first + 5_000_000_000]
-    assert 99 <= len(in_5_s) <= 101, f"{len(in_5_s)} frames in 5 s"
+    assert [f.sequence for f in frames] == list(range(len(frames)))  # none lost
+    assert 100 <= len(frames) <= 105, f"{len(frames)} frames in 5.2 s"  # 20 fps
+    # Exposure k starts at t0 + k x period on the monotonic clock and goes out once read (one period later): a
+    # count that drifted would show as a lag that grows. (Counting received frames in a window instead is at
+    # the mercy of the scheduler on a loaded machine: a late first frame lets 102 fit in 5 s.)
+    lags_ms = np.array([f.received_ns - f.sensor_timestamp_ns - PERIOD_NS for f in frames]) / 1e6
+    assert lags_ms.min() >= 0, "a frame went out before its read-out ended"
+    assert np.median(lags_ms) < 10 and lags_ms[-20:].max() < 150, lags_ms
     ts = [f.sensor_timestamp_ns for f in frames]
     assert all(b > a for a, b in pairwise(ts))
     # Absolute deadlines: every interval is exactly one period, so the count cannot drift.
     assert {b - a for a, b in pairwise(ts)} == {PERIOD_NS}
-    assert [f.sequence for f in frames] == list(range(len(frames)))
-    # On the monotonic clock, received after exposure, and promptly.
-    assert 0 <= ts[0] - t_start < 100_000_000
-    latencies = sorted(f.received_ns - f.sensor_timestamp_ns for f in frames)
-    assert latencies[0] >= PERIOD_NS
-    assert latencies[len(latencies) // 2] < 2 * PERIOD_NS
+    assert 0 <= ts[0] - t_start < 100_000_000  # on the monotonic clock
     for f in (frames[0], frames[-1]):
         assert decode(f.jpeg).shape == (648, 1152, 3)
     assert 0 < cam.cpu_s_per_frame < 0.025  # a few ms here; 50 ms is the whole frame budget

@@ -38,7 +38,10 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 @pytest.fixture(scope="module")
 def recorder() -> Iterator[Recorder]:
     with tempfile.TemporaryDirectory(prefix="polyumi-fuzz-") as tmp:
-        rec = sim_recorder(Path(tmp), [b"\xff\xd8\xff\xd9"])
+        # The fuzzer generates its cases in this process: on a loaded 2-core machine that alone can hold the
+        # camera thread back by the default 4 buffers (200 ms). With 1 s of buffers, a drop means a request
+        # really stalled the frame path.
+        rec = sim_recorder(Path(tmp), [b"\xff\xd8\xff\xd9"], camera_buffers=20)
         rec.start()
         assert _until(lambda: rec.latest_jpeg is not None, 5)
         try:
