@@ -38,9 +38,24 @@ def hardware_port(request: pytest.FixtureRequest) -> str:
     return port
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _collect_all_garbage_after_each_module() -> Iterator[None]:
+    """A full collection once a module's fixtures are gone (what `_collect_garbage_after_each_test` froze
+    included), then freeze the survivors again."""
+    yield
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
+
+
 @pytest.fixture(autouse=True)
 def _collect_garbage_after_each_test() -> Iterator[None]:
     """Collect after every test, so a leaked socket or file warns (as an error) in the test that leaked it,
-    not in whichever test the garbage collector happens to run in later."""
+    not in whichever test the garbage collector happens to run in later.
+
+    What survives is frozen (`gc.freeze`), so each collection looks only at what the test just made: a full
+    collection of the session's heap (torch, MuJoCo, hypothesis...) took up to 1 s a test late in the run,
+    a third of the suite's time."""
     yield
     gc.collect()
+    gc.freeze()
