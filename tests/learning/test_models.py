@@ -86,6 +86,13 @@ def test_audio_cnn_gives_96_tokens_from_log_mel() -> None:
     assert AudioCNN(width=16, grid=(8, 3))(torch.randn(1, 3, 128, 48)).shape == (1, 64, 8, 3)
 
 
+def test_audio_cnn_stride_two_halves_the_first_map_and_keeps_the_grid() -> None:
+    net = AudioCNN(width=16, grid=(8, 3), stride=2)
+    assert net.net[:3](torch.randn(1, 3, 128, 48)).shape == (1, 16, 64, 24)
+    assert net(torch.randn(2, 3, 128, 48)).shape == (2, 64, 8, 3)
+    assert VistaConfig.tiny().audio_stride == 2 and VistaConfig().audio_stride == 1  # the full model: as designed
+
+
 def test_state_mlp_keeps_leading_dims() -> None:
     assert StateMLP(16, 32)(torch.randn(3, 2, 16)).shape == (3, 2, 32)
 
@@ -96,6 +103,8 @@ def test_state_mlp_keeps_leading_dims() -> None:
         (lambda: ResNet18(width=12), "multiple of 8"),
         (lambda: ResNet18(norm="layer"), "norm"),
         (lambda: AudioCNN(grid=(0, 6)), "grid"),
+        (lambda: AudioCNN(stride=3), "stride"),
+        (lambda: VistaConfig(audio_stride=0), "audio_stride"),
         (lambda: VistaConfig(d_model=100), "d_model: expected a positive multiple of fusion_heads (8), got 100"),
         (lambda: VistaConfig(image_size=200), "image_size"),
         (lambda: VistaConfig(masked_modalities=("smell",)), "masked_modalities"),
