@@ -9,8 +9,13 @@ screen readers hear each problem once, and a lockout counts down. Screenshots la
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import os
 import re
+import signal
+import threading
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -31,6 +36,11 @@ CSP = "default-src 'self'"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 WAIT_MS = 15_000  # generous: a loaded 2-core machine runs the gripper, the server and Chromium
+#: Closing the browser takes well under a second; now and then (about one full run in three here, in teardown
+#: after a passing test) Chromium's zygote and the playwright driver spin at 100 % CPU and the close never
+#: returns. Past this, both are killed, so a hung browser costs 30 s instead of the whole CI run.
+CLOSE_TIMEOUT_S = 30.0
+logger = logging.getLogger(__name__)
 
 
 def _config(tmp_path: Path) -> DaemonConfig:
@@ -74,15 +84,56 @@ def browser(tmp_path: Path) -> Iterator[Any]:
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is not installed (apt install chromium)")
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    with sync_api.sync_playwright() as pw:
+    profile = tmp_path / "chromium-profile"
+    pw = sync_api.sync_playwright().start()
+    hung = threading.Event()
+
+    def kill_hung_browser() -> None:
+        hung.set()
+        _kill_browser(profile)
+
+    try:
         context = pw.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+            str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
             viewport={"width": 360, "height": 740}, device_scale_factor=2, is_mobile=True, has_touch=True,
             locale="en-US")
         try:
             yield context
         finally:
-            context.close()
+            watchdog = threading.Timer(CLOSE_TIMEOUT_S, kill_hung_browser)
+            watchdog.start()
+            try:
+                context.close()
+            except Exception:
+                if not hung.is_set():
+                    raise
+            finally:
+                watchdog.cancel()
+    finally:
+        try:
+            pw.stop()
+        except Exception:
+            if not hung.is_set():
+                raise
+        if hung.is_set():
+            logger.warning("Chromium did not close within %.0f s; killed it and the playwright driver",
+                           CLOSE_TIMEOUT_S)
+
+
+def _kill_browser(profile: Path) -> None:
+    """SIGKILL Chromium (every process started with this profile folder) and this process's playwright driver."""
+    me = str(os.getpid())
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            parent = (proc / "stat").read_text().rsplit(")", 1)[1].split()[1]
+        except OSError:
+            continue
+        if str(profile) in cmdline or (parent == me and "run-driver" in cmdline):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(proc.name), signal.SIGKILL)
 
 
 def _enforce_csp(context: Any, base: str) -> None:
