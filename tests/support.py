@@ -34,5 +34,5 @@ def sim_recorder(data_dir: Path, frames: list[bytes], camera_buffers: int | None
     config = with_overrides(DaemonConfig(), storage={"data_dir": data_dir, "min_free_mb": 1, "stop_free_mb": 0},
                             gopro={"enabled": False})
     return Recorder(config, None, SimTactileCamera(CameraConfig(warmup_s=0.2), frames=frames,
-                                                     buffers=camera_buffers or BUFFERS),
+                                                     buffers=BUFFERS if camera_buffers is None else camera_buffers),
                     SimAudioSource(AudioConfig()))

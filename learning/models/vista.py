@@ -60,7 +60,7 @@ class VistaConfig:
         self.audio_grid = tuple(int(v) for v in self.audio_grid)  # type: ignore[assignment]
         self.masked_modalities = tuple(self.masked_modalities)
         for name in ("d_model", "fusion_layers", "fusion_heads", "dit_layers", "dit_heads", "image_size",
-                     "history", "action_horizon", "action_dim", "state_dim", "flow_steps", "audio_stride"):
+                     "history", "action_horizon", "action_dim", "state_dim", "flow_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ConfigError(f"model.{name}: expected a positive int, got {value!r}")
@@ -76,6 +76,9 @@ class VistaConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0 or value % 8:
                 raise ConfigError(f"model.{name}: expected a positive multiple of 8, got {value!r}")
+        # AudioCNN's rule, checked on load rather than only at build.
+        if isinstance(self.audio_stride, bool) or self.audio_stride not in (1, 2):
+            raise ConfigError(f"model.audio_stride: expected 1 or 2, got {self.audio_stride!r}")
         if self.stem_norm not in ("group", "batch"):
             raise ConfigError(f"model.stem_norm: expected 'group' or 'batch', got {self.stem_norm!r}")
         if len(self.audio_grid) != 2 or min(self.audio_grid) <= 0:

@@ -105,6 +105,7 @@ def test_state_mlp_keeps_leading_dims() -> None:
         (lambda: AudioCNN(grid=(0, 6)), "grid"),
         (lambda: AudioCNN(stride=3), "stride"),
         (lambda: VistaConfig(audio_stride=0), "audio_stride"),
+        (lambda: VistaConfig(audio_stride=3), "audio_stride: expected 1 or 2"),
         (lambda: VistaConfig(d_model=100), "d_model: expected a positive multiple of fusion_heads (8), got 100"),
         (lambda: VistaConfig(image_size=200), "image_size"),
         (lambda: VistaConfig(masked_modalities=("smell",)), "masked_modalities"),
