@@ -36,10 +36,10 @@ CSP = "default-src 'self'"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 WAIT_MS = 15_000  # generous: a loaded 2-core machine runs the gripper, the server and Chromium
-#: Closing the browser takes well under a second; now and then (about one full run in three here, in teardown
-#: after a passing test) Chromium's zygote and the playwright driver spin at 100 % CPU and the close never
-#: returns. Past this, both are killed, so a hung browser costs 30 s instead of the whole CI run.
-CLOSE_TIMEOUT_S = 30.0
+#: Starting or closing the browser takes a few seconds at most; now and then (in 2 of 4 full runs here, once
+#: closing after a passing test, once starting) Chromium's zygote and the playwright driver spin at 100 % CPU
+#: and the call never returns. Past this both are killed: a start is tried once more, a close is done.
+HANG_TIMEOUT_S = 30.0
 logger = logging.getLogger(__name__)
 
 
@@ -85,39 +85,64 @@ def browser(tmp_path: Path) -> Iterator[Any]:
         pytest.skip(f"{CHROMIUM} is not installed (apt install chromium)")
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     profile = tmp_path / "chromium-profile"
-    pw = sync_api.sync_playwright().start()
-    hung = threading.Event()
-
-    def kill_hung_browser() -> None:
-        hung.set()
-        _kill_browser(profile)
-
+    for attempt in (1, 2):
+        pw = sync_api.sync_playwright().start()
+        with _watchdog(profile) as hung:
+            try:
+                context = pw.chromium.launch_persistent_context(
+                    str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+                    viewport={"width": 360, "height": 740}, device_scale_factor=2, is_mobile=True, has_touch=True,
+                    locale="en-US")
+            except Exception:
+                if not hung.is_set():
+                    _stop(pw, hung)
+                    raise
+        if not hung.is_set():
+            break
+        _stop(pw, hung)
+        logger.warning("Chromium did not start within %.0f s (attempt %d); killed it", HANG_TIMEOUT_S, attempt)
+    else:
+        pytest.fail(f"Chromium hung starting, twice (killed after {HANG_TIMEOUT_S:.0f} s each)")
     try:
-        context = pw.chromium.launch_persistent_context(
-            str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-            viewport={"width": 360, "height": 740}, device_scale_factor=2, is_mobile=True, has_touch=True,
-            locale="en-US")
-        try:
-            yield context
-        finally:
-            watchdog = threading.Timer(CLOSE_TIMEOUT_S, kill_hung_browser)
-            watchdog.start()
+        yield context
+    finally:
+        with _watchdog(profile) as hung:
             try:
                 context.close()
             except Exception:
                 if not hung.is_set():
+                    _stop(pw, hung)
                     raise
-            finally:
-                watchdog.cancel()
-    finally:
-        try:
-            pw.stop()
-        except Exception:
-            if not hung.is_set():
-                raise
+        _stop(pw, hung)
         if hung.is_set():
             logger.warning("Chromium did not close within %.0f s; killed it and the playwright driver",
-                           CLOSE_TIMEOUT_S)
+                           HANG_TIMEOUT_S)
+
+
+@contextlib.contextmanager
+def _watchdog(profile: Path) -> Iterator[threading.Event]:
+    """Kill Chromium and the driver (`_kill_browser`) when the block outlasts HANG_TIMEOUT_S; the event says so."""
+    hung = threading.Event()
+
+    def fire() -> None:
+        hung.set()
+        _kill_browser(profile)
+
+    timer = threading.Timer(HANG_TIMEOUT_S, fire)
+    timer.start()
+    try:
+        yield hung
+    finally:
+        timer.cancel()
+
+
+def _stop(pw: Any, hung: threading.Event) -> None:
+    """Stop playwright; after a kill its driver is gone, and the error that says so is expected."""
+    try:
+        pw.stop()
+    except Exception:
+        if not hung.is_set():
+            raise
 
 
 def _kill_browser(profile: Path) -> None:
