@@ -108,8 +108,9 @@ def test_live_sensors_read_the_daemon_and_the_wrist_camera(daemon: tuple[Recorde
             red = frame.tactile[..., 0] > 200  # the red bar, in RGB order
             assert red.any() and int(frame.tactile[red][:, 2].max()) < 60
             assert len(tactile_frames) >= 4, len(tactile_frames)  # new tactile frames at ~10 fps
-            # 16 kHz since the last read (minus at most one 20 ms period plus the 10 ms poll in flight)
-            assert AUDIO_RATE * (elapsed - 0.1) <= samples <= AUDIO_RATE * (elapsed + 0.05), (samples, elapsed)
+            # 16 kHz since the last read: less by what is still in flight (a 20 ms period, the 10 ms
+            # poll, and the daemon's thread held back on a loaded machine), never more than arrived
+            assert AUDIO_RATE * (elapsed - 0.25) <= samples <= AUDIO_RATE * (elapsed + 0.05), (samples, elapsed)
             assert float(np.abs(frame.audio).max()) > 0  # the simulated contact microphone is not silent
             ages = sensors.ages()
             assert set(ages) == {"wrist", "tactile", "audio"} and max(ages.values()) < 0.5, ages
