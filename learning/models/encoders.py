@@ -26,6 +26,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 NORMS = ("group", "batch")
 MAX_GROUPS = 32
 MIN_GROUP_CHANNELS = 2
+AUDIO_STRIDES = (1, 2)  # what AudioCNN's first conv may take (VistaConfig checks it on load)
 
 
 def group_count(channels: int) -> int:
@@ -142,8 +143,8 @@ class AudioCNN(nn.Module):
     def __init__(self, in_ch: int = 3, width: int = 64, grid: tuple[int, int] = (16, 6), norm: str = "group",
                  stride: int = 1) -> None:
         super().__init__()
-        if stride not in (1, 2):
-            raise ConfigError(f"audio stride: expected 1 or 2, got {stride}")
+        if stride not in AUDIO_STRIDES:
+            raise ConfigError(f"audio stride: expected {' or '.join(map(str, AUDIO_STRIDES))}, got {stride}")
         if width <= 0 or width % 8:
             raise ConfigError(f"audio width: expected a positive multiple of 8, got {width}")
         if len(grid) != 2 or min(grid) <= 0:

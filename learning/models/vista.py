@@ -22,7 +22,7 @@ from polyumi.learning.models.base import (
     mask_inputs,
     randn,
 )
-from polyumi.learning.models.encoders import AudioCNN, ResNet18, StateMLP
+from polyumi.learning.models.encoders import AUDIO_STRIDES, AudioCNN, ResNet18, StateMLP
 from polyumi.learning.models.flow import interpolate, sample_time, target_velocity
 from polyumi.learning.models.layers import KV, DiTBlock, FinalLayer, TimeEmbedding, TransformerBlock, init_linears
 
@@ -77,8 +77,9 @@ class VistaConfig:
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0 or value % 8:
                 raise ConfigError(f"model.{name}: expected a positive multiple of 8, got {value!r}")
         # AudioCNN's rule, checked on load rather than only at build.
-        if isinstance(self.audio_stride, bool) or self.audio_stride not in (1, 2):
-            raise ConfigError(f"model.audio_stride: expected 1 or 2, got {self.audio_stride!r}")
+        if isinstance(self.audio_stride, bool) or self.audio_stride not in AUDIO_STRIDES:
+            raise ConfigError(f"model.audio_stride: expected {' or '.join(map(str, AUDIO_STRIDES))}, "
+                              f"got {self.audio_stride!r}")
         if self.stem_norm not in ("group", "batch"):
             raise ConfigError(f"model.stem_norm: expected 'group' or 'batch', got {self.stem_norm!r}")
         if len(self.audio_grid) != 2 or min(self.audio_grid) <= 0:
