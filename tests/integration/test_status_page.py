@@ -10,6 +10,7 @@ screen readers hear each problem once, and a lockout counts down. Screenshots la
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -18,7 +19,7 @@ import signal
 import threading
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -87,17 +88,12 @@ def browser(tmp_path: Path) -> Iterator[Any]:
     profile = tmp_path / "chromium-profile"
     for attempt in (1, 2):
         pw = sync_api.sync_playwright().start()
-        with _watchdog(profile) as hung:
-            try:
-                context = pw.chromium.launch_persistent_context(
-                    str(profile), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-                    viewport={"width": 360, "height": 740}, device_scale_factor=2, is_mobile=True, has_touch=True,
-                    locale="en-US")
-            except Exception:
-                if not hung.is_set():
-                    _stop(pw, hung)
-                    raise
-        if not hung.is_set():
+        launch = functools.partial(
+            pw.chromium.launch_persistent_context, str(profile), executable_path=str(CHROMIUM), headless=True,
+            args=CHROMIUM_ARGS, viewport={"width": 360, "height": 740}, device_scale_factor=2, is_mobile=True,
+            has_touch=True, locale="en-US")
+        context, hung = _watched(pw, profile, launch)
+        if not hung:
             break
         _stop(pw, hung)
         logger.warning("Chromium did not start within %.0f s (attempt %d); killed it", HANG_TIMEOUT_S, attempt)
@@ -106,22 +102,16 @@ def browser(tmp_path: Path) -> Iterator[Any]:
     try:
         yield context
     finally:
-        with _watchdog(profile) as hung:
-            try:
-                context.close()
-            except Exception:
-                if not hung.is_set():
-                    _stop(pw, hung)
-                    raise
+        _, hung = _watched(pw, profile, context.close)
         _stop(pw, hung)
-        if hung.is_set():
+        if hung:
             logger.warning("Chromium did not close within %.0f s; killed it and the playwright driver",
                            HANG_TIMEOUT_S)
 
 
-@contextlib.contextmanager
-def _watchdog(profile: Path) -> Iterator[threading.Event]:
-    """Kill Chromium and the driver (`_kill_browser`) when the block outlasts HANG_TIMEOUT_S; the event says so."""
+def _watched(pw: Any, profile: Path, call: Callable[[], Any]) -> tuple[Any, bool]:
+    """`call()` and whether it hung: past HANG_TIMEOUT_S Chromium and the driver are killed (`_kill_browser`),
+    and the error that the kill makes the call raise is expected. Any other error stops playwright and is raised."""
     hung = threading.Event()
 
     def fire() -> None:
@@ -131,17 +121,23 @@ def _watchdog(profile: Path) -> Iterator[threading.Event]:
     timer = threading.Timer(HANG_TIMEOUT_S, fire)
     timer.start()
     try:
-        yield hung
+        result = call()
+    except Exception:
+        if not hung.is_set():
+            _stop(pw, False)
+            raise
+        result = None
     finally:
         timer.cancel()
+    return result, hung.is_set()
 
 
-def _stop(pw: Any, hung: threading.Event) -> None:
+def _stop(pw: Any, hung: bool) -> None:
     """Stop playwright; after a kill its driver is gone, and the error that says so is expected."""
     try:
         pw.stop()
     except Exception:
-        if not hung.is_set():
+        if not hung:
             raise
 
 
