@@ -332,13 +332,19 @@ def test_hand_is_event_based(server: SimServer) -> None:
     with FrankaHand(server.host, deadband_m=0.005) as hand:
         assert isinstance(hand, Gripper)
         assert hand.max_width == pytest.approx(0.08)
-        t0 = time.monotonic()
-        hand.command(0.07)
-        hand.command(0.072)  # inside the deadband of the newest target: dropped
+        took = []
+
+        def command(width: float) -> None:
+            t0 = time.monotonic()
+            hand.command(width)
+            took.append(time.monotonic() - t0)
+
+        command(0.07)
+        command(0.072)  # inside the deadband of the newest target: dropped
         for width in (0.02, 0.05, 0.03):  # while the first move runs: each replaces the pending one
             time.sleep(0.05)
-            hand.command(width)
-        assert time.monotonic() - t0 < 0.3  # command() never blocks on the hand
+            command(width)
+        assert sum(took) < 0.5, took  # command() never blocks on the hand (waiting for these moves: > 2 s)
         assert hand.busy and hand.target == pytest.approx(0.03)
         assert hand.wait_idle(8.0)
         assert hand.width() == pytest.approx(0.03, abs=0.004)

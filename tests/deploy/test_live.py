@@ -140,8 +140,13 @@ def test_streams_reconnect_after_the_daemon_restarts(daemon: tuple[Recorder, int
         assert sensors.tactile.connects >= 2 and sensors.audio.connects >= 2
         sensors.read()
         assert any("tactile stream back" in r.message for r in caplog.records)
-        time.sleep(0.2)
-        assert len(sensors.read().audio) > 0.1 * AUDIO_RATE
+        got = [0]  # audio flows again: 0.1 s of it arrives (on a loaded machine it may come late, not never)
+
+        def _drained() -> bool:
+            got[0] += len(sensors.read().audio)
+            return got[0] >= 0.1 * AUDIO_RATE
+
+        assert until(_drained, 5), got
     finally:
         sensors.close()
         server.stop()

@@ -150,6 +150,15 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _state(base: str, token: str) -> str:
+    """The daemon's state as `GET /api/status` reports it."""
+    import urllib.request
+
+    req = urllib.request.Request(f"{base}/api/status", headers={"Authorization": f"Bearer {token}"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return str(json.loads(r.read())["state"])
+
+
 def _post(url: str, body: dict[str, object] | None, token: str | None) -> tuple[int, dict[str, object]]:
     import urllib.error
     import urllib.request
@@ -183,9 +192,10 @@ def test_sim_button_over_http(tmp_path: Path) -> None:
         assert _post(f"{base}/api/sim/button", {"press": "sideways"}, token)[0] == 422  # bad input: a clear 4xx
         assert _post(f"{base}/api/monitor", {"enabled": True}, token) == (200, {"monitor": True})  # live headphones
         assert _post(f"{base}/api/sim/button", {"press": "short"}, token) == (200, {"pressed": "short"})
-        time.sleep(2.0)
+        assert _until(lambda: _state(base, token) == "recording", 10)  # the press is handled off-thread
+        time.sleep(1.0)
         assert _post(f"{base}/api/sim/button", {"press": "short"}, token)[0] == 200
-        time.sleep(1.5)
+        assert _until(lambda: _state(base, token) == "ready", 15)
         assert _post(f"{base}/api/recording/stop", None, token)[0] == 409  # nothing is recording any more
     finally:
         proc.terminate()
