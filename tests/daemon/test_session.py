@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import until
 
 from polyumi.daemon.devices.audio import AudioChunk
 from polyumi.daemon.devices.camera import ExposureState, TactileFrame
@@ -100,21 +102,23 @@ def test_a_session_round_trips_through_the_reader(writer: SessionWriter) -> None
 
 
 def test_wav_header_is_valid_after_every_checkpoint(writer: SessionWriter) -> None:
-    for i in range(10):
-        writer.add_audio(chunk(i))
-        time.sleep(0.15)  # longer than the 0.1 s checkpoint
+    def covered(samples: int) -> bool:
         with wave.open(str(writer.path / WAV)) as w:
             frames = w.getnframes()
         size = (writer.path / WAV).stat().st_size
         assert frames * 4 + 44 <= size  # the header never claims samples that are not on disk
-        assert frames >= i * 320  # and every earlier checkpoint's samples are covered
+        return frames >= samples
+
+    for i in range(10):
+        writer.add_audio(chunk(i))
+        assert until(functools.partial(covered, (i + 1) * 320), 5, interval=0.01)  # a later checkpoint (0.1 s)
     manifest = json.loads((writer.path / MANIFEST).read_text())
     assert manifest["state"] == "recording" and manifest["counts"]["audio_samples"] >= 9 * 320
 
 
 CRASH_SCRIPT = """
-import sys, time
-sys.path.insert(0, sys.argv[2])
+import os, sys, time
+sys.path[:0] = [sys.argv[2], os.path.dirname(sys.argv[2])]  # this folder, and tests/ for support
 from test_session import frame, chunk, info
 from polyumi.daemon.session import SessionWriter
 w = SessionWriter(sys.argv[1], info("20261212T000000Z-kill"), checkpoint_s=0.2)
@@ -133,17 +137,25 @@ def test_sigkill_mid_recording_is_recovered(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-c", CRASH_SCRIPT, str(tmp_path), str(Path(__file__).parent)],
                             stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None and proc.stdout.readline().strip() == "started"
-    time.sleep(1.5)
+
+    def checkpointed() -> int:
+        try:
+            return int(json.loads((path / MANIFEST).read_text())["counts"]["frames"])
+        except (OSError, ValueError, KeyError):
+            return 0
+
+    path = tmp_path / "sessions" / "20261212T000000Z-kill"
+    assert until(lambda: checkpointed() >= 40, 15)
+    saved = checkpointed()  # the writer goes on; it is killed at or after this checkpoint
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
     proc.stdout.close()
-    path = tmp_path / "sessions" / "20261212T000000Z-kill"
     assert json.loads((path / MANIFEST).read_text())["state"] == "recording"
     assert recover_sessions(tmp_path) == ["20261212T000000Z-kill"]
     s = Session.open(path)
     assert s.state == "recovered" and "stopped while recording" in s.manifest["recovery"]["reason"]
     frames = list(s.frames())
-    assert len(frames) >= 40  # at least everything before the last checkpoint
+    assert len(frames) >= saved  # at least everything before the last checkpoint
     for record, jpeg in frames:
         assert jpeg == fake_jpeg(record.sequence, 5000)
     with wave.open(str(path / WAV)) as w:
@@ -160,10 +172,10 @@ def test_free_space_guard_stops_cleanly(tmp_path: Path) -> None:
     w.open()
     for i in range(20):
         w.add_frame(frame(i), 0.5, i)
-    time.sleep(0.2)
+    assert until(lambda: w.counts.frames == 20, 5)  # written while there is room
     free["bytes"] = 50 << 20
-    time.sleep(0.2)
-    assert errors and "disk full" in errors[0]
+    assert until(lambda: bool(errors), 5)  # the next check (every 0.05 s checkpoint) sees it
+    assert "disk full" in errors[0]
     assert not w.add_frame(frame(99), 0.5, 99)  # refused from now on
     manifest = w.close()
     assert manifest["state"] == "complete" and "disk full" in manifest["stop_reason"]

@@ -45,16 +45,23 @@ def test_a_button_press_records_a_session(tmp_path: Path) -> None:
     assert session.manifest["devices"]["audio"] == "AlsaAudioSource"  # through ALSA's file plugin
     records = session.frame_records()
     t = np.array([r.sensor_ns for r in records])
-    assert np.all(np.diff(t) > 0)
-    in_5s = int(np.count_nonzero(t < t[0] + 5_000_000_000))
-    assert abs(in_5s - 100) <= 1, in_5s  # 20 fps, +-1 frame over 5 s
+    steps = np.diff(t) / 50_000_000  # sensor periods between recorded frames: 1, or more where one was lost
+    assert np.all(steps == np.round(steps)) and np.all(steps >= 1), np.unique(steps)  # paced at 20 fps
+    first_5s = t[t < t[0] + 5_000_000_000]
+    assert abs((first_5s[-1] - first_5s[0]) // 50_000_000 + 1 - 100) <= 1  # 100 sensor periods in 5 s
+    # The simulated sensor, like libcamera, loses a frame only when its thread is 4 frames late (a loaded
+    # machine); a recorder that took every other frame would lose ~50 here.
+    lost = int(np.sum(steps - 1))
+    assert lost <= 5 and len(first_5s) >= 95, (lost, len(first_5s))
     assert all(r.led_duty is not None for r in records)  # every frame knows the duty that lit it
     periods = session.audio_periods()
     starts = np.array([p["t_first_ns"] for p in periods])
     assert np.all(np.diff(starts) > 0)
     audio = session.audio()
-    span_s = (starts[-1] - starts[0]) / 1e9 + periods[-1]["frames"] / 16000
-    rate = audio.shape[0] / span_s
+    first_sample = np.array([p["sample"] for p in periods])
+    assert first_sample[-1] + periods[-1]["frames"] == audio.shape[0]
+    # Each period is stamped when it was read, so one late read moves its stamp: fit all of them.
+    rate = float(np.polyfit((starts - starts[0]) / 1e9, first_sample, 1)[0])
     assert abs(rate - 16000) <= 80, rate  # 16,000 samples per second +-0.5 %
     assert session.contact_audio().std() > 1  # the contact channel carries signal
     kinds = [e["kind"] for e in session.manifest["events"]]
