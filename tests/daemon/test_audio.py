@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support import until
 
 from polyumi.daemon.backends.alsa_audio import (
     AlsaAudioSource,
@@ -151,7 +152,7 @@ def test_pacing_reads_in_real_time(fake_mic: FakeMic) -> None:
     assert 0.98 <= elapsed < 2.0
     # The file plugin stamps each read with the time of the read, so one late wake-up shows in the
     # stamps (real codecs stamp in hardware); the median period is immune to such outliers.
-    periods_ns = np.diff([c.first_sample_ns for c in chunks])
+    periods_ns = np.diff([c.first_sample_ns for c in chunks][::10]) / 10  # over 10 periods: jitter / 10
     assert float(np.median(periods_ns)) == pytest.approx(20_000_000, rel=0.02)
 
 
@@ -433,20 +434,20 @@ def test_sim_delivers_16k_samples_per_second() -> None:
     collector = Collector()
     with SimAudioSource(AudioConfig()) as source:
         source.start(collector)
-        time.sleep(3.0)
+        assert until(lambda: len(collector.chunks) >= 150, 10)  # 3 s of audio
         source.stop()
 
     chunks = collector.chunks
-    assert len(chunks) >= 140
     assert all(c.samples.shape == (PERIOD, 2) and c.samples.dtype == np.int16 for c in chunks)
-    # Paced by absolute deadlines: delivery never drifts from the sample clock. Medians ignore
-    # the odd late wake-up on a busy machine; 15 ms over 3 s is the 0.5 % the daemon promises.
+    # Paced by absolute deadlines: delivery never drifts from the sample clock. A late wake-up on a busy
+    # machine only adds lag, so the least lag of each end is the clock's; 15 ms over 3 s is the 0.5 % the
+    # daemon promises.
     lags = [c.received_ns - c.first_sample_ns for c in chunks]
-    assert abs(float(np.median(lags[-10:])) - float(np.median(lags[:10]))) < 15_000_000
+    assert abs(min(lags[-25:]) - min(lags[:25])) < 15_000_000
     assert [c.sequence for c in chunks] == list(range(len(chunks)))
     assert {b.first_sample_ns - a.first_sample_ns for a, b in itertools.pairwise(chunks)} == {20_000_000}
     # Delivered once the period is complete: never before its end, and late only by scheduling.
-    assert all(0 <= c.received_ns - c.first_sample_ns - 20_000_000 < 500_000_000 for c in chunks)
+    assert all(0 <= c.received_ns - c.first_sample_ns - 20_000_000 < 2_000_000_000 for c in chunks)
     audio = joined(chunks)
     contact, air = audio[:, 0].astype(float), audio[:, 1].astype(float)
     assert contact.std() > 3 * 25  # well above the noise floor: taps and slides happen

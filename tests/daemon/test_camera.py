@@ -204,7 +204,7 @@ def test_sim_drop_next_is_seen_by_the_detector(sim: Callable[..., SimTactileCame
 
 def test_sim_pre_encoded_frames_cycle_with_pacing(sim: Callable[..., SimTactileCamera]) -> None:
     jpegs = [bytes(cv2.imencode(".jpg", np.full((648, 1152, 3), v, np.uint8))[1]) for v in (60, 120, 180)]
-    cam = sim(frames=jpegs, config=CameraConfig(warmup_s=0.2))
+    cam = sim(frames=jpegs, config=CameraConfig(warmup_s=0.2), buffers=50)  # a loaded machine loses none
     cam.open()
     out = Collector()
     t_start = time.monotonic_ns()
@@ -217,7 +217,10 @@ def test_sim_pre_encoded_frames_cycle_with_pacing(sim: Callable[..., SimTactileC
     cam.stop()
     frames = out.frames
     assert [f.jpeg for f in frames[:6]] == jpegs + jpegs
-    assert 19 <= len(frames) <= 21  # one second at 20 fps
+    # One second at 20 fps: never more (a frame goes out once read out), fewer only if this machine held the
+    # camera thread back, and then none is lost: contiguous, one sensor period apart.
+    assert 15 <= len(frames) <= 21, len(frames)
+    assert [f.sequence for f in frames] == list(range(len(frames)))
     assert {b.sensor_timestamp_ns - a.sensor_timestamp_ns for a, b in pairwise(frames)} == {
         PERIOD_NS}
     # No pixels are rendered, yet the reference still follows the LED through the plant model.

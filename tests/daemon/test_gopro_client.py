@@ -376,6 +376,7 @@ def test_busy_camera_waits_before_commands_but_not_for_keep_alive_or_shutter_off
         await client.keep_alive()  # never waits (it would time out here), and asks nothing first
         await client.set_shutter(False)  # how encoding ends: never waits either
         assert [m for _, m in cam.requests[before:]] == [p.encode_keep_alive(), p.encode_shutter(False)]
+        client._timeout_s = 10.0  # this wait is released by the camera, not by the timeout (tested above)
         task = asyncio.create_task(client.set_shutter(True))
         await asyncio.sleep(0.2)
         assert not task.done() and shutter_on not in [m for _, m in cam.requests]

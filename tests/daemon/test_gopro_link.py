@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,7 +41,15 @@ def _link(camera: SimGoPro, settings: GoProSettings = FAST) -> tuple[GoProLink, 
 
 def test_connects_applies_the_preset_and_records_a_clip_with_ordered_evidence(camera: SimGoPro,
                                                                               tmp_path: Path) -> None:
-    link, events = _link(camera, dataclasses.replace(FAST, align_clock=True))
+    utc_reads: list[float] = []
+
+    def utc() -> float:
+        utc_reads.append(time.time())
+        return utc_reads[-1]
+
+    events: list[tuple[str, dict[str, Any]]] = []
+    link = GoProLink(camera, camera.address, dataclasses.replace(FAST, align_clock=True), utc_s=utc,
+                     on_event=lambda kind, details: events.append((kind, details)))
     with link:
         assert link.wait_connected(10), link.status()
         status = link.status()
@@ -54,7 +63,10 @@ def test_connects_applies_the_preset_and_records_a_clip_with_ordered_evidence(ca
     assert st["pi_monotonic_ns_before"] <= st["pi_monotonic_ns_after"] <= start["shutter_on_monotonic_ns"]
     assert start["shutter_on_monotonic_ns"] < start["encoding_monotonic_ns"] < stop["shutter_off_monotonic_ns"]
     assert stop["shutter_off_monotonic_ns"] <= stop["stopped_monotonic_ns"]
-    assert st["pi_utc_before"] % 1.0 < 0.2  # sent just after a whole second: the camera keeps whole seconds
+    # Sent just after a whole second (the camera keeps whole seconds): it waited from the read before for the
+    # next one. How soon after it went out depends on this machine's load; the evidence records when.
+    asked = utc_reads[utc_reads.index(st["pi_utc_before"]) - 1]
+    assert math.floor(asked) + 1 <= st["pi_utc_before"] < math.floor(asked) + 2
     local, tz_min, dst = local_time_now(st["pi_utc_before"])
     assert st["local"] == local.isoformat() and st["tz_offset_min"] == tz_min and st["dst"] == dst
     assert camera.local_time()[0].replace(microsecond=0) >= local  # the camera's clock was set from ours
@@ -77,7 +89,8 @@ def test_keep_alives_hold_the_link_and_a_drop_reconnects_with_backoff(camera: Si
         camera.drop_link("out of range")
         assert until(lambda: not link.connected, timeout=2)
         assert (link.problem() or "").startswith("GoPro not connected (")
-        time.sleep(1.0)  # attempts after 0.1, 0.2, 0.4, 0.4 s: the backoff doubles up to its maximum
+        # attempts after 0.1, 0.2, 0.4, 0.4 s: the backoff doubles up to its maximum
+        assert until(lambda: sum("reconnecting in" in m for m in caplog.messages) >= 4, timeout=10)
         camera.advertising = True
         assert until(lambda: link.connected, timeout=10)
         assert link.status().reconnects == 1

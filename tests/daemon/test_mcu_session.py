@@ -189,7 +189,7 @@ def test_link_refuses_use_before_connect_and_reports_a_silent_mcu() -> None:
     with pytest.raises(McuNotConnected):
         link.set_status(wire.STATE_READY)
     with pytest.raises(McuHandshakeError, match="did not answer HELLO"):
-        link.connect(timeout_s=0.5)
+        link.connect(timeout_s=1.5)
     assert t.closed
     frames = wire.Decoder(wire.HOST_TO_MCU).feed(t.written)
     assert sum(1 for f in frames if f.type == wire.HELLO) >= 2  # it retried

@@ -128,6 +128,7 @@ def test_a_silent_server_times_out_to_none(server: SimPiSugarServer, make_batter
     assert battery.poll() is None
     assert server.requests >= 1
     server.silent = False
+    battery.timeout_s = 5.0  # the next answer may come late on a loaded machine; it must come
     assert battery.poll() is not None  # reconnected after the timeout
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from support import until as _until
@@ -37,7 +36,7 @@ def test_without_an_mcu_the_daemon_is_degraded_and_still_records(tmp_path: Path)
         assert _until(lambda: rec.state == DEGRADED, 2)
         assert any("MCU" in p for p in rec.status().problems)
         rec.start_recording()  # a degraded gripper can still record, from the API
-        time.sleep(0.5)
+        assert _until(lambda: rec.status().frames >= 5, 5)
         manifest = rec.stop_recording()
         assert manifest["counts"]["frames"] >= 5
     finally:

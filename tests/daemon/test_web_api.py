@@ -39,7 +39,9 @@ SID = "20250101T120000Z-00ff"
 
 
 def _recorder(tmp_path: Path, frames: list[bytes] = JPEGS) -> Recorder:
-    return sim_recorder(tmp_path, frames)
+    # 20 buffers (1 s): these tests hammer the API from this process, which can hold the camera thread back
+    # on a loaded machine; they check the API, and that no frame is lost to it
+    return sim_recorder(tmp_path, frames, camera_buffers=20)
 
 
 def _strict_json(text: str) -> object:
@@ -70,6 +72,7 @@ def _record(c: TestClient, seconds: float = 0.6, **body: str) -> str:
     r = c.post("/api/recording/start", headers=AUTH, json=body or None)
     assert r.status_code == 200, r.text
     time.sleep(seconds)
+    assert _until(lambda: c.get("/api/status", headers=AUTH).json()["frames"] >= 5, 5)  # 0.25 s of frames at least
     assert c.post("/api/recording/stop", headers=AUTH).status_code == 200
     return str(r.json()["session_id"])
 
@@ -240,7 +243,7 @@ def test_start_stop_next_and_monitor(recorder: Recorder) -> None:
         status = c.get("/api/status", headers=AUTH).json()
         assert status["state"] == "recording" and status["session_id"] == sid
         assert {"battery", "minutes_left", "free_bytes", "audio_level_dbfs", "next_task"} <= set(status)
-        time.sleep(0.5)
+        assert _until(lambda: c.get("/api/status", headers=AUTH).json()["frames"] >= 5, 5)
         stopped = c.post("/api/recording/stop", headers=AUTH).json()
         assert stopped["session_id"] == sid and stopped["counts"]["frames"] >= 5
         assert c.post("/api/monitor", headers=AUTH, json={"enabled": True}).json() == {"monitor": True}
@@ -494,7 +497,7 @@ def test_bad_requests_never_disturb_a_recording(recorder: Recorder) -> None:
                 raw = {k.encode(): v.encode("latin-1") for k, v in sent.items()}
                 r = c.request(method, path, headers=raw, content=body)
                 assert 400 <= r.status_code < 500, (method, path, r.status_code, r.text)
-        time.sleep(0.5)
+        assert _until(lambda: recorder.status().frames > frames_before, 5)
         status = recorder.status()
         assert status.state == RECORDING and status.session_id == sid and status.frames > frames_before
         assert status.dropped_frames == 0

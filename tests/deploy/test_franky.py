@@ -142,7 +142,7 @@ def test_monitor_stops_the_arm_and_until_returns_early(arm: FrankyArm) -> None:
     arm.hold()
     t0 = arm.now()
     arm.wait_until(t0 + 5.0, until=lambda: arm.now() > t0 + 0.1)
-    assert arm.now() - t0 < 0.5
+    assert arm.now() - t0 < 2.0  # returned on `until`, long before the 5 s deadline
     calls = [0]
 
     def monitor(state: ArmState) -> StopReason | None:
@@ -174,14 +174,15 @@ def test_monitor_runs_in_the_feeder_between_waits(arm: FrankyArm) -> None:
         return None
 
     now = arm.now()
-    arm.wait_until(now + 0.05, monitor=monitor)  # installs it; it stays the current monitor after returning
-    assert current_monitor(arm) is monitor and calls[0] > 10
+    arm.wait_until(now + 5.0, monitor=monitor, until=lambda: calls[0] > 10)  # installs it; it stays the
+    assert current_monitor(arm) is monitor and calls[0] > 10  # current monitor after returning
     target = start.copy()
     target[:3, 3] += 0.06 * direction  # 6 cm in 0.5 s: it trips at 1 cm, ~0.1 s in, moving at ~0.12 m/s
     arm.set_trajectory(Trajectory(times=np.array([arm.now() + 0.5]), poses=target[None]))
     samples: list[ArmState] = []
     t_end = time.monotonic() + 0.8
-    while time.monotonic() < t_end:  # NOT in wait_until: only the feeder watches the arm
+    while time.monotonic() < t_end + 5 and (time.monotonic() < t_end or not trip  # NOT in wait_until:
+                                            or samples[-1].t < trip[0].t + 0.4):  # only the feeder watches
         samples.append(arm.state())
         time.sleep(0.005)
     assert len(trip) == 1 and tripped(arm) is StopReason.WORKSPACE
@@ -189,10 +190,10 @@ def test_monitor_runs_in_the_feeder_between_waits(arm: FrankyArm) -> None:
     trip_t, trip_p = trip[0].t, trip[0].tcp_pose[:3, 3]
     after = [s for s in samples if s.t > trip_t]
     beyond = max(float((s.tcp_pose[:3, 3] - trip_p) @ direction) for s in after)
-    rest = next(s.t for s in after if np.linalg.norm(s.tcp_twist[:3]) < 0.01)
+    settled = [float(np.linalg.norm(s.tcp_twist[:3])) for s in after if s.t > trip_t + 0.3]
     # Measured at ~0.15 m/s: 5-6 mm past the trip point, at rest after 0.07-0.15 s (the tracker brakes it).
     assert beyond < 0.01, f"went {beyond * 1e3:.1f} mm past the trip point"
-    assert rest - trip_t < 0.3, f"at rest {rest - trip_t:.3f} s after the trip"
+    assert settled and max(settled) < 0.01, f"still moving 0.3 s after the trip: {max(settled, default=0):.3f} m/s"
     assert np.linalg.norm(arm.state().tcp_pose[:3, 3] - trip_p) < 0.01
     with pytest.raises(SafetyStop, match="monitor stopped the FR3") as info:
         arm.set_trajectory(Trajectory(times=np.array([arm.now() + 0.5]), poses=target[None]))

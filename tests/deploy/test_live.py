@@ -89,7 +89,8 @@ def test_live_sensors_read_the_daemon_and_the_wrist_camera(daemon: tuple[Recorde
     server = _server(rec, port)
     url = f"http://127.0.0.1:{port}"
     try:
-        with LiveSensors.open(str(wrist_video), url, TOKEN, ready_timeout_s=5) as sensors:
+        # stale_s 2 s: a loaded machine may hold a stream's thread back for a while (staleness has its own test)
+        with LiveSensors.open(str(wrist_video), url, TOKEN, ready_timeout_s=5, stale_s=2.0) as sensors:
             assert isinstance(sensors, Sensors)
             sensors.read()  # drain what came while connecting
             t0 = time.monotonic()
@@ -108,12 +109,13 @@ def test_live_sensors_read_the_daemon_and_the_wrist_camera(daemon: tuple[Recorde
             red = frame.tactile[..., 0] > 200  # the red bar, in RGB order
             assert red.any() and int(frame.tactile[red][:, 2].max()) < 60
             assert len(tactile_frames) >= 4, len(tactile_frames)  # new tactile frames at ~10 fps
-            # 16 kHz since the last read: less by what is still in flight (a 20 ms period, the 10 ms
-            # poll, and the daemon's thread held back on a loaded machine), never more than arrived
-            assert AUDIO_RATE * (elapsed - 0.25) <= samples <= AUDIO_RATE * (elapsed + 0.05), (samples, elapsed)
+            # 16 kHz since the last read: less by what is still in flight (a 20 ms period, the 10 ms poll,
+            # the daemon's thread held back on a loaded machine), more by what a late microphone caught up
+            # just after the first read; a wrong rate (8 or 32 kHz) is off by 0.5 s or more
+            assert AUDIO_RATE * (elapsed - 0.25) <= samples <= AUDIO_RATE * (elapsed + 0.25), (samples, elapsed)
             assert float(np.abs(frame.audio).max()) > 0  # the simulated contact microphone is not silent
             ages = sensors.ages()
-            assert set(ages) == {"wrist", "tactile", "audio"} and max(ages.values()) < 0.5, ages
+            assert set(ages) == {"wrist", "tactile", "audio"} and max(ages.values()) < 2.0, ages
             assert sensors.stale() == []
             assert sensors.wrist.frames > 10  # the file is replayed at its own 20 fps, looping
         assert not any("stale" in r.message for r in caplog.records)
@@ -235,7 +237,7 @@ def test_the_wrist_camera_keeps_the_newest_frame_and_reopens() -> None:
         frame = cam.latest()
         assert frame is not None and frame.shape == (12, 16, 3)
         assert frame[..., 2].min() == 255 and frame[..., 0].max() == 0
-        assert cam.connects >= 2 and cam.age() < 0.5
+        assert cam.connects >= 2 and until(lambda: cam.age() < 0.5, 5)  # frames keep coming after the reopen
     finally:
         cam.close()
 

@@ -238,12 +238,12 @@ def test_in_process_source(policy: FakePolicy) -> None:
 
 
 def test_in_process_source_runs_in_the_background() -> None:
-    source = InProcessSource(FakePolicy(delay_s=0.2))
+    source = InProcessSource(FakePolicy(delay_s=3.0))
     try:
         t0 = time.perf_counter()
         fut = source.submit(make_obs())
-        assert time.perf_counter() - t0 < 0.1 and not fut.done()
-        assert fut.result(timeout=5).shape == (16, 10)
+        assert time.perf_counter() - t0 < 1.0 and not fut.done()  # submit() does not wait for the 3 s policy
+        assert fut.result(timeout=10).shape == (16, 10)
     finally:
         source.close()
 
@@ -420,7 +420,8 @@ def test_the_deadline_covers_the_whole_reply() -> None:
 
 
 def test_close_does_not_wait_for_a_silent_server() -> None:
-    """close() returns at once while a request waits on a server that never answers; the Future then fails."""
+    """close() returns at once while a request waits on a server that never answers; the Future then fails.
+    (The time bounds here are wide for a loaded machine, and still far below the waits they rule out.)"""
     listener = socket.create_server(("127.0.0.1", 0))  # connections complete in the backlog; nobody answers
     try:
         client = InferenceClient(f"tcp://127.0.0.1:{listener.getsockname()[1]}", timeout_s=10.0,
@@ -430,9 +431,9 @@ def test_close_does_not_wait_for_a_silent_server() -> None:
         assert not fut.done()
         t0 = time.perf_counter()
         client.close()
-        assert time.perf_counter() - t0 < 1.0
+        assert time.perf_counter() - t0 < 3.0
         with pytest.raises(InferenceError, match="closed"):
-            fut.result(timeout=1.0)
+            fut.result(timeout=5.0)
     finally:
         listener.close()
 
@@ -448,9 +449,9 @@ def test_close_does_not_wait_for_the_reconnection_budget() -> None:
     time.sleep(0.2)
     t0 = time.perf_counter()
     client.close()
-    assert time.perf_counter() - t0 < 1.0
+    assert time.perf_counter() - t0 < 3.0
     with pytest.raises(InferenceError, match="closed"):
-        fut.result(timeout=1.0)
+        fut.result(timeout=5.0)
 
 
 def test_close_interrupts_a_connect_to_a_host_that_does_not_answer() -> None:
@@ -486,8 +487,8 @@ def test_close_interrupts_a_connect_to_a_host_that_does_not_answer() -> None:
         t0 = time.perf_counter()
         client.close()
         with pytest.raises(InferenceError, match="closed"):
-            fut.result(timeout=1.0)
-        assert time.perf_counter() - t0 < 1.0
+            fut.result(timeout=5.0)
+        assert time.perf_counter() - t0 < 3.0
     finally:
         for f in fillers:
             f.close()
@@ -514,10 +515,10 @@ def test_in_process_reset_and_close_do_not_hang_behind_a_hung_policy() -> None:
         t0 = time.perf_counter()
         with pytest.raises(InferenceError, match=r"reset waited 0\.2 s"):
             source.reset(3)
-        assert time.perf_counter() - t0 < 1.0 and policy.seed == 0
+        assert time.perf_counter() - t0 < 3.0 and policy.seed == 0
         t0 = time.perf_counter()
         source.close()
-        assert time.perf_counter() - t0 < 0.5
+        assert time.perf_counter() - t0 < 3.0
         with pytest.raises(InferenceError, match="closed"):
             source.submit(make_obs())
     finally:

@@ -180,11 +180,14 @@ def test_wipe_expert_erases_the_line_through_the_loop(wipe_run: tuple[WipeTask, 
 def test_wipe_hook_is_cheap(wipe_run: tuple[WipeTask, Scene, EpisodeResult]) -> None:
     """on_step runs inside the 1 kHz controller loop: decimated, its mean cost stays far below a tick."""
     task, scene, _ = wipe_run
-    n = 2000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        task.on_step(scene)
-    per_call = (time.perf_counter() - t0) / n
+    n = 400
+    batches = []
+    for _ in range(5):  # the best batch: a loaded machine only adds time
+        t0 = time.perf_counter()
+        for _ in range(n):
+            task.on_step(scene)
+        batches.append((time.perf_counter() - t0) / n)
+    per_call = min(batches)
     assert per_call < 100e-6, f"{per_call * 1e6:.1f} µs per call"
 
 

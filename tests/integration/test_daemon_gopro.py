@@ -117,8 +117,7 @@ def test_a_lost_gopro_leaves_the_local_streams_recording_and_the_gap_in_the_sess
     assert until(lambda: gripper.status().degraded, timeout=3)
     status = gripper.status()
     assert status.state == "recording" and any("lost" in p for p in status.problems), status.problems
-    time.sleep(1.0)
-    assert gripper.status().frames > frames_before + 10  # the local streams go on
+    assert until(lambda: gripper.status().frames > frames_before + 10, timeout=5)  # the local streams go on
     camera.advertising = True
     assert until(lambda: gripper.gopro is not None and gripper.gopro.connected, timeout=5)
     assert until(lambda: not gripper.status().degraded, timeout=3), gripper.status().problems

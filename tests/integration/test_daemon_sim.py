@@ -80,7 +80,7 @@ def test_status_and_api_methods(tmp_path: Path) -> None:
             assert _until(lambda: recorder.state == READY, 10)
             recorder.set_next(kind="calibration", task="width sweep")
             sid = recorder.start_recording()
-            time.sleep(1.0)
+            assert _until(lambda: recorder.status().frames > 10, 5)
             s = recorder.status()
             assert s.state == RECORDING and s.session_id == sid and s.frames > 10
             assert s.mcu_link and s.led_duty is not None
@@ -113,7 +113,16 @@ def test_sigkill_mid_recording_then_restart_recovers(tmp_path: Path) -> None:
         proc.stdin.write("start\n")
         proc.stdin.flush()
         assert proc.stdout.readline().startswith("recording ")
-        time.sleep(2.5)
+
+        def checkpointed() -> bool:  # what the checkpoints (1 s) have made durable so far
+            try:
+                (folder,) = (tmp_path / "sessions").iterdir()
+                counts = json.loads((folder / "manifest.json").read_text())["counts"]
+            except (OSError, ValueError, KeyError):
+                return False
+            return bool(counts["frames"] >= 20 and counts["audio_samples"] > 16000)
+
+        assert _until(checkpointed, 15)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:

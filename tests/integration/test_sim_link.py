@@ -70,10 +70,11 @@ def _link(sim: SimProcess) -> McuLink:
     return link
 
 
-def _collect(link: McuLink, seconds: float) -> list[McuEvent]:
+def _collect(link: McuLink, seconds: float, until: Callable[[list[McuEvent]], bool] | None = None) -> list[McuEvent]:
+    """The events of the next `seconds`, or fewer once `until(events)` holds."""
     out: list[McuEvent] = []
     deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
+    while (left := deadline - time.monotonic()) > 0 and not (until and until(out)):
         e = link.next_event(timeout=left)
         if e is not None:
             out.append(e)
@@ -96,8 +97,8 @@ def test_handshake_heartbeats_button_leds_and_garbage(sim: SimProcess) -> None:
         assert info.firmware_version == (0, 1, 0) and info.protocol_version == (wire.PROTOCOL_VERSION, 0)
         assert info.board_id == "e6614c311b7e5a2f" and info.reset_cause == "power_on"
 
-        beats = _of(_collect(link, 2.3), McuHeartbeat)
-        assert len(beats) >= 2, beats
+        beats = _of(_collect(link, 10, until=lambda got: len(_of(got, McuHeartbeat)) >= 2), McuHeartbeat)
+        assert len(beats) >= 2, beats  # at 1 Hz
         assert beats[-1].mcu_time_us > beats[0].mcu_time_us
         assert beats[-1].displayed_state == "booting"  # the MCU hears our heartbeats: no link-lost
 
