@@ -107,7 +107,7 @@ def test_wav_header_is_valid_after_every_checkpoint(writer: SessionWriter) -> No
             frames = w.getnframes()
         size = (writer.path / WAV).stat().st_size
         assert frames * 4 + 44 <= size  # the header never claims samples that are not on disk
-        return frames >= samples
+        return bool(frames >= samples)
 
     for i in range(10):
         writer.add_audio(chunk(i))
