@@ -15,6 +15,8 @@ bytes, length-prefixed frames), each answered in order on the same connection:
 recv_t / start_t / end_t are the server's wall clock (time.time()): their differences are exact, comparisons
 with the client's `sent_t` only as good as the two machines' clock sync. Each connection has its own thread;
 predictions are serialized (one policy, one GPU stream), so several clients work but queue behind each other.
+A connection may sit idle between requests for as long as it likes; one that sends part of a request and
+then nothing for `frame_timeout_s` (30 s) is closed, so a stalled client does not hold its thread forever.
 
 This module imports only the standard library and typer at load time: `polyumi` must start on machines
 without numpy, msgpack or torch (the gripper's Pi); the server's dependencies are imported when it starts.
@@ -44,6 +46,7 @@ logger = logging.getLogger(__name__)
 __all__ = ["DEFAULT_PORT", "InferenceServer", "policy_info", "serve", "serve_cmd", "warm_up"]
 
 DEFAULT_PORT = 8765
+FRAME_TIMEOUT_S = 30.0  # once a request's header arrived, the rest must arrive within this
 DEPLOY_HINT = "the deployment extras are not installed: pip install 'polyumi[deploy]'"
 TRAIN_HINT = "the learning stack is not installed: pip install 'polyumi[train]' (install torch first)"
 
@@ -74,12 +77,16 @@ class InferenceServer:
     """
 
     def __init__(self, policy: Policy, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
-                 info: dict[str, Any] | None = None, delay_s: float = 0.0, max_frame: int | None = None) -> None:
+                 info: dict[str, Any] | None = None, delay_s: float = 0.0, max_frame: int | None = None,
+                 frame_timeout_s: float = FRAME_TIMEOUT_S) -> None:
         from polyumi.host.deploy import wire
         from polyumi.host.errors import DeployError
 
         if delay_s < 0:
             raise DeployError(f"InferenceServer: delay_s must be >= 0, got {delay_s}")
+        if not frame_timeout_s > 0:
+            raise DeployError(f"InferenceServer: frame_timeout_s must be > 0, got {frame_timeout_s}")
+        self.frame_timeout_s = frame_timeout_s
         self.policy = policy
         self.host = host
         self.port = port
@@ -184,8 +191,13 @@ class InferenceServer:
         logger.info("client %s:%s connected", peer[0], peer[1])
         try:
             while not self._stop.is_set():
+                conn.settimeout(None)  # between requests a client may be idle for as long as it likes
                 try:
-                    message = wire.recv_message(conn, self.max_frame)
+                    message = wire.recv_message(conn, self.max_frame, frame_timeout_s=self.frame_timeout_s)
+                except TimeoutError:  # a request begun and never finished: it would hold this thread forever
+                    logger.warning("client %s:%s sent part of a request and nothing for %.0f s; closing",
+                                   peer[0], peer[1], self.frame_timeout_s)
+                    break
                 except InferenceError as exc:  # oversized or undecodable: the stream cannot be trusted any more
                     logger.warning("client %s:%s sent a bad frame (%s); closing", peer[0], peer[1], exc)
                     self._send(conn, {"error": str(exc)})

@@ -189,12 +189,14 @@ def _recv_exactly(sock: socket.socket, n: int, deadline: float | None) -> bytes 
     return bytes(buf)
 
 
-def recv_message(sock: socket.socket, max_frame: int = MAX_FRAME, *, deadline: float | None = None) -> Any:
+def recv_message(sock: socket.socket, max_frame: int = MAX_FRAME, *, deadline: float | None = None,
+                 frame_timeout_s: float | None = None) -> Any:
     """The next message, or None when the peer closed the connection cleanly between messages.
 
     ConnectionError when it closed mid-frame, TimeoutError when `deadline` (time.monotonic()) passed before
-    the whole message arrived (without a deadline: when one recv outlasted the socket's own timeout),
-    InferenceError for an oversized frame or malformed bytes.
+    the whole message arrived, or `frame_timeout_s` after its header (so a server may wait for a request
+    forever, but not for the rest of one), or (with neither) when one recv outlasted the socket's own
+    timeout; InferenceError for an oversized frame or malformed bytes.
     """
     header = _recv_exactly(sock, _HEADER.size, deadline)
     if header is None:
@@ -202,6 +204,9 @@ def recv_message(sock: socket.socket, max_frame: int = MAX_FRAME, *, deadline: f
     (n,) = _HEADER.unpack(header)
     if n > max_frame:
         raise InferenceError(f"peer announced a frame of {n} bytes, over the limit of {max_frame}")
+    if frame_timeout_s is not None:
+        frame_deadline = time.monotonic() + frame_timeout_s
+        deadline = frame_deadline if deadline is None else min(deadline, frame_deadline)
     payload = _recv_exactly(sock, n, deadline) if n else b""
     if payload is None:
         raise ConnectionError("connection closed after a frame header")

@@ -310,6 +310,21 @@ def test_oversized_frame_is_refused(server: InferenceServer) -> None:
         assert wire.recv_message(sock) is None  # and the server hung up
 
 
+def test_a_stalled_request_is_dropped_and_an_idle_connection_is_kept(policy: FakePolicy,
+                                                                     caplog: pytest.LogCaptureFixture) -> None:
+    with InferenceServer(policy, port=0, frame_timeout_s=0.5) as srv, \
+            socket.create_connection(srv.address, timeout=10) as stalled, \
+            socket.create_connection(srv.address, timeout=10) as idle:
+        stalled.sendall(struct.pack(">I", 1000) + b"\x81" * 10)  # 10 of 1000 bytes, then nothing
+        t0 = time.monotonic()
+        assert stalled.recv(1) == b""  # the server hung up on it ...
+        assert 0.4 < time.monotonic() - t0 < 8
+        assert any("sent part of a request" in r.message for r in caplog.records)
+        time.sleep(0.6)  # ... but an idle connection, longer than the frame timeout, still gets its answer
+        wire.send_message(idle, {"op": "health"})
+        assert wire.recv_message(idle)["ok"] is True
+
+
 def test_client_reconnects_after_a_restart(policy: FakePolicy) -> None:
     srv = InferenceServer(policy, port=0).start()
     port = srv.port
