@@ -113,6 +113,8 @@ class RecorderLike(Protocol):
 
     def add_frame(self, frame: SensorFrame, width: float, *, audio: bool = True) -> None: ...
 
+    def add_command(self, trajectory: Trajectory, obs_time: float, sent: float) -> None: ...
+
     def finish(self, result: EpisodeResult) -> str | None: ...
 
 
@@ -381,6 +383,8 @@ class _Episode:
             traj = Trajectory(times=traj.times, poses=poses, widths=traj.widths)
         traj = self._checked(traj, tcp, now, commit_until=plan.next_obs_time)
         self.arm.set_trajectory(traj)  # the backend retimes it to its speed limits (interpolate.limit_speed)
+        if self.recorder is not None:
+            self.recorder.add_command(traj, p.t_obs, now)
         self.traj = traj
         self.watchdog.feed(now)
         self.holding = False

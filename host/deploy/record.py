@@ -2,7 +2,8 @@
 
 A `RolloutRecorder` collects one episode in memory while `run_episode` runs (the loop feeds it): the wrist and
 tactile frames and the contact audio of every 10 Hz tick, the measured TCP pose at `pose_rate_hz` (from the
-state monitor, i.e. every control tick, decimated), and the measured finger width per tick. At the end it writes
+state monitor, i.e. every control tick, decimated), the measured finger width per tick, and every chunk's
+trajectory as it was sent to the arm (the store's optional `commands`: what it was told). At the end it writes
 one episode through `polyumi.learning.store.EpisodeStoreWriter` (docs/episode-store.md): times on the episode's
 timeline (t = 0 at the policy's first observation), poses in the robot's base frame, `meta.task` the task's
 name, `meta.success` true only for a full success, the loop's figures (stop reason, latency, metrics) in
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from polyumi.host.deploy.types import ArmState, SensorFrame
+from polyumi.host.deploy.types import ArmState, SensorFrame, Trajectory
 from polyumi.host.errors import DeployError
 from polyumi.learning.data.features import AUDIO_RATE
 
@@ -73,6 +74,9 @@ class RolloutRecorder:
         self._widths: list[float] = []
         self._audio: list[np.ndarray] = []
         self._audio_t0: float | None = None
+        self._chunk_t: list[float] = []
+        self._obs_t: list[float] = []
+        self._commands: list[Trajectory] = []
 
     def start(self, t0: float) -> None:
         """The episode starts at robot time `t0` (t = 0 of the recording); earlier samples are ignored."""
@@ -115,6 +119,26 @@ class RolloutRecorder:
         elif audio:
             self._audio.append(np.clip(np.asarray(frame.audio, dtype=np.float32).ravel(), -1.0, 1.0))
 
+    def add_command(self, trajectory: Trajectory, obs_time: float, sent: float) -> None:
+        """A chunk's trajectory as the loop sent it to the arm at robot time `sent`, predicted from the
+        observation at `obs_time` (the store's `commands`: what the robot was told, beside what it did)."""
+        if self.t0 is None or len(trajectory.times) == 0:
+            return
+        t = float(sent) - self.t0
+        if self._chunk_t and t <= self._chunk_t[-1]:
+            logger.debug("recorder: a chunk sent at %.4f s is not after the previous one; dropped", t)
+            return
+        self._chunk_t.append(t)
+        self._obs_t.append(min(float(obs_time) - self.t0, t))
+        self._commands.append(Trajectory(times=np.array(trajectory.times, dtype=np.float64) - self.t0,
+                                         poses=np.array(trajectory.poses, dtype=np.float64),
+                                         widths=np.array(trajectory.widths, dtype=np.float32)))
+
+    @property
+    def chunks(self) -> int:
+        """Chunks recorded by `add_command` so far."""
+        return len(self._chunk_t)
+
     @property
     def frames(self) -> int:
         return len(self._frame_t)
@@ -123,6 +147,7 @@ class RolloutRecorder:
         """The collected rollout as EpisodeData (validated by the store's schema)."""
         from polyumi.learning.store import (
             AudioStream,
+            CommandStream,
             EpisodeData,
             EpisodeMeta,
             GripperStream,
@@ -136,6 +161,16 @@ class RolloutRecorder:
         success = None if success_label is None else success_label == "full"
         quality = {k: v for k, v in result.as_dict().items() if k != "episode_id"}
         pcm = np.concatenate(self._audio) if self._audio else np.zeros(0, dtype=np.float32)
+        commands = None
+        if self._commands:
+            k = [len(c.times) for c in self._commands]
+            widths = [c.widths if len(c.widths) == n else np.full(n, np.nan, np.float32)
+                      for c, n in zip(self._commands, k, strict=True)]
+            commands = CommandStream(chunk_t=np.asarray(self._chunk_t), obs_t=np.asarray(self._obs_t),
+                                     chunk=np.repeat(np.arange(len(k)), k),
+                                     t=np.concatenate([c.times for c in self._commands]),
+                                     matrix=np.concatenate([c.poses for c in self._commands]),
+                                     width=np.concatenate(widths))
         return EpisodeData(
             wrist=ImageStream(np.stack(self._wrist), np.asarray(self._frame_t)),
             tactile=ImageStream(np.stack(self._tactile), np.asarray(self._frame_t)),
@@ -144,6 +179,7 @@ class RolloutRecorder:
             gripper=GripperStream(np.asarray(self._width_t), np.asarray(self._widths)),
             meta=EpisodeMeta(task=self.task, scene=self.scene, success=success, quality=_jsonable(quality),
                              provenance=_jsonable(self.provenance)),
+            commands=commands,
         )
 
     def _pose_snapshot(self) -> tuple[np.ndarray, np.ndarray]:

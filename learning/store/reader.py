@@ -23,6 +23,7 @@ from polyumi.learning.errors import SchemaError, StoreError
 from polyumi.learning.store.schema import (
     FORMAT,
     READABLE_VERSIONS,
+    CommandStream,
     EpisodeMeta,
     check_root_attrs,
     interp_extrapolate,
@@ -42,6 +43,9 @@ EPISODE_ARRAYS = (
     "gripper/t",
     "gripper/width",
 )
+#: The optional arrays of a rollout's commands (``CommandStream``): all present or none.
+COMMAND_ARRAYS = ("commands/chunk_t", "commands/obs_t", "commands/chunk", "commands/t", "commands/matrix",
+                  "commands/width")
 
 
 def array_digest(data: npt.ArrayLike) -> str:
@@ -217,6 +221,12 @@ class Episode:
             self.pose: npt.NDArray[np.float64] = np.asarray(group["pose/matrix"][...], dtype=np.float64)
             self.gripper_t: npt.NDArray[np.float64] = np.asarray(group["gripper/t"][...], dtype=np.float64)
             self.gripper_width: npt.NDArray[np.float32] = np.asarray(group["gripper/width"][...], dtype=np.float32)
+            #: What the robot was told (rollouts only; None for demonstrations).
+            self.commands: CommandStream | None = None
+            if "commands" in group:
+                cg = group["commands"]
+                self.commands = CommandStream(**{k: np.asarray(cg[k][...]) for k in
+                                                 ("chunk_t", "obs_t", "chunk", "t", "matrix", "width")})
         except StoreError:
             raise
         except Exception as exc:  # a missing array or attr, or a chunk that does not decode
@@ -350,6 +360,8 @@ class EpisodeStore:
         except Exception as exc:
             return [f"episode {eid!r}: cannot open: {type(exc).__name__}: {exc}"]
         names = list(EPISODE_ARRAYS) + (["audio/anchors"] if "audio/anchors" in recorded else [])
+        if any(name in recorded for name in COMMAND_ARRAYS):
+            names += COMMAND_ARRAYS
         shapes: dict[str, tuple[int, ...]] = {}
         for name in names:
             where = f"episode {eid!r}: {name}"
@@ -383,7 +395,9 @@ class EpisodeStore:
             f, t = shapes.get(f"{cam}/frames"), shapes.get(f"{cam}/t")
             if f is not None and t is not None and f[0] != t[0]:
                 out.append(f"episode {eid!r}: {cam}: {f[0]} frames but {t[0]} timestamps")
-        for a, b in (("pose/t", "pose/matrix"), ("gripper/t", "gripper/width")):
+        for a, b in (("pose/t", "pose/matrix"), ("gripper/t", "gripper/width"), ("commands/chunk_t", "commands/obs_t"),
+                     ("commands/t", "commands/matrix"), ("commands/t", "commands/width"),
+                     ("commands/t", "commands/chunk")):
             if a in shapes and b in shapes and shapes[a][0] != shapes[b][0]:
                 out.append(f"episode {eid!r}: {a} has {shapes[a][0]} samples, {b} {shapes[b][0]}")
         return out

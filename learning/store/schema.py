@@ -198,6 +198,64 @@ class GripperStream:
 
 
 @dataclass
+class CommandStream:
+    """What the robot was told (a rollout's, optional): every chunk's trajectory as it was sent to the arm.
+
+    Per chunk c: ``chunk_t[c]`` when it was sent, ``obs_t[c]`` the time of the observation it was predicted from
+    (``chunk_t - obs_t`` is its latency), both (C,) s. Per commanded point: ``chunk`` (K,) the chunk it belongs
+    to (non-decreasing), ``t`` (K,) its time (increasing within a chunk), ``matrix`` (K, 4, 4) the absolute TCP
+    target, ``width`` (K,) the finger target in metres, NaN where none was commanded. A chunk replaces the one
+    before from its ``chunk_t`` on, so the target in force at time t is the newest chunk sent at or before t.
+    """
+
+    chunk_t: np.ndarray
+    obs_t: np.ndarray
+    chunk: np.ndarray
+    t: np.ndarray
+    matrix: np.ndarray
+    width: np.ndarray
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.chunk_t).shape[0] if np.ndim(self.chunk_t) == 1 else 0
+        if c < 1:
+            raise StoreError(f"commands.chunk_t: expected (C>=1,) send times, got shape {np.shape(self.chunk_t)}")
+        self.chunk_t = _times(self.chunk_t, c, "commands.chunk_t")
+        obs = np.asarray(self.obs_t, dtype=np.float64)
+        if obs.shape != (c,) or not np.all(np.isfinite(obs)) or np.any(obs > self.chunk_t + 1e-9):
+            raise StoreError(f"commands.obs_t: expected ({c},) finite times, each at or before its chunk_t")
+        self.obs_t = obs
+        m = np.asarray(self.matrix, dtype=np.float64)
+        if m.ndim != 3 or m.shape[1:] != (4, 4) or m.shape[0] < 1 or not np.all(np.isfinite(m)):
+            raise StoreError(f"commands.matrix: expected finite (K>=1, 4, 4), got {m.shape}")
+        err = rigidity_error(m)
+        if np.any(err > RIGID_TOL):
+            raise StoreError(f"commands.matrix[{int(np.argmax(err))}]: expected a rigid transform, "
+                             f"got error {float(err.max()):.3g}")
+        self.matrix = m
+        k = m.shape[0]
+        idx = np.asarray(self.chunk)
+        if idx.shape != (k,) or not np.issubdtype(idx.dtype, np.integer):
+            raise StoreError(f"commands.chunk: expected ({k},) integer chunk indices, got {idx.shape} {idx.dtype}")
+        if k and (idx[0] < 0 or idx[-1] >= c or np.any(np.diff(idx) < 0)):
+            raise StoreError(f"commands.chunk: expected non-decreasing indices in [0, {c}), got [{idx.min()}, "
+                             f"{idx.max()}]")
+        self.chunk = idx.astype(np.int32)
+        t = np.asarray(self.t, dtype=np.float64)
+        if t.shape != (k,) or not np.all(np.isfinite(t)):
+            raise StoreError(f"commands.t: expected ({k},) finite times, got {t.shape}")
+        same = np.diff(self.chunk) == 0
+        if np.any(np.diff(t)[same] <= 0):
+            raise StoreError("commands.t: expected strictly increasing times within each chunk")
+        self.t = t
+        w = np.asarray(self.width, dtype=np.float32)
+        finite = w[np.isfinite(w)] if w.shape == (k,) else w
+        if w.shape != (k,) or np.any(np.isinf(w)) or (finite.size and (finite.min() < MIN_WIDTH_M
+                                                                      or finite.max() > MAX_WIDTH_M)):
+            raise StoreError(f"commands.width: expected ({k},) metres in [{MIN_WIDTH_M}, {MAX_WIDTH_M}] or NaN")
+        self.width = w
+
+
+@dataclass
 class EpisodeMeta:
     """What an episode is: the task, optional class label / scene / outcome, and free-form quality and provenance.
 
@@ -262,6 +320,7 @@ class EpisodeData:
     pose: PoseStream
     gripper: GripperStream
     meta: EpisodeMeta
+    commands: CommandStream | None = None  # rollouts: what the robot was told (absent in demonstrations)
 
     def __post_init__(self) -> None:
         for name, cls in (
@@ -275,6 +334,8 @@ class EpisodeData:
             v = getattr(self, name)
             if not isinstance(v, cls):
                 raise StoreError(f"episode.{name}: expected {cls.__name__}, got {type(v).__name__}")
+        if self.commands is not None and not isinstance(self.commands, CommandStream):
+            raise StoreError(f"episode.commands: expected CommandStream or None, got {type(self.commands).__name__}")
         self.wrist.name = "wrist"
         self.tactile.name = "tactile"
         self._check_clocks()
@@ -305,6 +366,8 @@ class EpisodeData:
         audio = self.audio_span()
         if audio is not None:
             spans["audio"] = audio
+        if self.commands is not None:  # when chunks were sent (their targets may run past the end)
+            spans["commands.chunk_t"] = (float(self.commands.chunk_t[0]), float(self.commands.chunk_t[-1]))
         for name, (first, _) in spans.items():
             if not lo <= first <= hi:
                 raise StoreError(

@@ -236,6 +236,15 @@ class EpisodeStoreWriter:
         n = ep.gripper.t.shape[0]
         put(gg, "t", ep.gripper.t, (n,), "float64", small=True)
         put(gg, "width", ep.gripper.width, (n,), "float32", small=True)
+        if ep.commands is not None:
+            cg = g.create_group("commands")
+            c, k = ep.commands.chunk_t.shape[0], ep.commands.t.shape[0]
+            put(cg, "chunk_t", ep.commands.chunk_t, (c,), "float64", small=True)
+            put(cg, "obs_t", ep.commands.obs_t, (c,), "float64", small=True)
+            put(cg, "chunk", ep.commands.chunk, (k,), "int32", small=True)
+            put(cg, "t", ep.commands.t, (k,), "float64", small=True)
+            put(cg, "matrix", ep.commands.matrix, (k, 4, 4), "float64", small=True)
+            put(cg, "width", ep.commands.width, (k,), "float32", small=True)
         n_frames = {cam: arrays[f"{cam}/frames"]["shape"][0] for cam in ("wrist", "tactile")}
         g.attrs.update({"arrays": arrays, "n_frames": n_frames, "n_samples": m})
         g.attrs["complete"] = True  # LAST: readers only see episodes whose every array is on disk

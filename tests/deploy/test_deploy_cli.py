@@ -46,6 +46,8 @@ def test_deploy_scripted_wipe_records_and_prints_json(tmp_path: Path) -> None:
     rec = store.episode(0)
     assert rec.meta.task == "wipe" and rec.meta.provenance["seed"] == 4 and rec.meta.success is not None
     assert rec.wrist.frames[0].shape == (240, 320, 3) and rec.tactile.frames[0].shape == (162, 288, 3)
+    assert rec.commands is not None and len(rec.commands.chunk_t) == summary["latency_ms"]["chunks"]
+    assert np.median(rec.commands.chunk_t - rec.commands.obs_t) == pytest.approx(0.151, abs=0.0015)  # as measured
     saved = json.loads((out / "deploy.json").read_text())
     assert saved["settings"]["task"] == "wipe" and saved["safety"]["max_external_force"] == 60.0
     assert ep["source_timing"]["count"] >= 3 and ep["source_timing"]["inference_p50_ms"] > 0  # the policy's own

@@ -459,6 +459,16 @@ def test_the_rollout_is_recorded_in_the_episode_store(tmp_path: Path, source: In
     assert ep.pose[-1][0, 3] - ep.pose[0][0, 3] == pytest.approx(0.14, abs=0.02)
     assert ep.audio.window(1.5, 0.5).any()
     assert len(ep.gripper_t) == 16
+    # ... and what it was told: every chunk's trajectory as sent, beside what it did
+    cmd = ep.commands
+    assert cmd is not None and len(cmd.chunk_t) == result.chunks == 5  # 3 actions of each run: one per 0.3 s
+    assert np.all(cmd.obs_t <= cmd.chunk_t) and np.all(np.diff(cmd.chunk_t) > 0)
+    firsts = np.searchsorted(cmd.chunk, np.arange(len(cmd.chunk_t)))
+    assert np.allclose(cmd.t[firsts], cmd.chunk_t)  # each trajectory starts where it was sent
+    assert np.all(np.isfinite(cmd.width))  # the loop always commands the fingers
+    last = cmd.chunk == cmd.chunk[-1]  # the plan in force at the end: where the arm was sent, and went
+    target = cmd.matrix[last][np.searchsorted(cmd.t[last], ep.pose_t[-1]).clip(0, last.sum() - 1)]
+    assert np.linalg.norm(target[:3, 3] - ep.pose[-1][:3, 3]) < 0.02
 
 
 def test_config_is_validated() -> None:

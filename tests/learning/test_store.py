@@ -19,6 +19,7 @@ from polyumi.learning.store import (
     FORMAT,
     SCHEMA_VERSION,
     AudioStream,
+    CommandStream,
     EpisodeData,
     EpisodeMeta,
     EpisodeStore,
@@ -253,6 +254,57 @@ def test_anchored_audio_timing(tmp_path: Path) -> None:
     assert a.index_at(a.time_of(12345.0)) == pytest.approx(12345.0)
     win = a.window(0.6, 0.5)
     np.testing.assert_array_equal(win[-1], ep.audio.pcm[8000] / np.float32(32768.0))
+
+
+def make_commands(chunks: int = 3, points: int = 4) -> CommandStream:
+    """A rollout's commands: `chunks` trajectories of `points` targets, sent 0.3 s apart."""
+    chunk_t = 0.05 + 0.3 * np.arange(chunks)
+    t = np.concatenate([c + 0.1 * np.arange(points) for c in chunk_t])
+    rot = axis_angle_matrix(np.array([[0.0, 0.0, 1.0]] * t.size), np.linspace(0.0, 0.3, t.size))
+    return CommandStream(chunk_t=chunk_t, obs_t=chunk_t - 0.05, chunk=np.repeat(np.arange(chunks), points), t=t,
+                         matrix=make_pose(rot, np.linspace(0, 0.1, t.size)[:, None] * np.ones(3)),
+                         width=np.full(t.size, 0.05))
+
+
+def test_a_rollouts_commands_round_trip_and_are_verified(tmp_path: Path) -> None:
+    base = make_episode()
+    cmd = make_commands()
+    with EpisodeStoreWriter(tmp_path / "s") as w:
+        w.add(EpisodeData(**_with(base, commands=cmd)))
+        w.add(base)  # a demonstration: no commands
+    st = EpisodeStore(tmp_path / "s")
+    assert st.verify() == []
+    got = st.episode(0).commands
+    assert got is not None and st.episode(1).commands is None
+    for name in ("chunk_t", "obs_t", "chunk", "t", "matrix", "width"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(cmd, name))
+    assert pickle.loads(pickle.dumps(st.episode(0))).commands is not None
+    root: Any = zarr.open_group(str(tmp_path / "s"), mode="r+", zarr_format=3)
+    root["episodes/ep000000/commands/t"][0] = -1.0  # damage: the digest recorded when written catches it
+    assert any("commands/t" in p and "digest" in p for p in EpisodeStore(tmp_path / "s").verify())
+
+
+def test_commands_are_validated() -> None:
+    c = make_commands()
+    fields = {k: getattr(c, k) for k in ("chunk_t", "obs_t", "chunk", "t", "matrix", "width")}
+    bad = [
+        ({"obs_t": c.chunk_t + 0.01}, "at or before its chunk_t"),
+        ({"chunk": c.chunk[::-1].copy()}, "non-decreasing"),
+        ({"chunk": c.chunk + 5}, "non-decreasing indices in"),
+        ({"t": np.zeros_like(c.t)}, "increasing times within each chunk"),
+        ({"width": np.full(c.t.size, 40.0)}, "metres"),
+        ({"matrix": c.matrix * 2}, "rigid"),
+        ({"chunk_t": c.chunk_t[::-1].copy()}, "strictly increasing"),
+    ]
+    for change, match in bad:
+        with pytest.raises(StoreError, match=match):
+            CommandStream(**{**fields, **change})
+    nan_ok = CommandStream(**{**fields, "width": np.full(c.t.size, np.nan)})  # no finger command: NaN
+    assert np.isnan(nan_ok.width).all()
+    # on the wrong clock: refused like any stream
+    with pytest.raises(StoreError, match=r"commands\.chunk_t: expected the first time"):
+        EpisodeData(**_with(make_episode(), commands=CommandStream(**{**fields, "chunk_t": c.chunk_t + 1.7e9,
+                                                                       "obs_t": c.obs_t + 1.7e9})))
 
 
 def _shifted(ep: EpisodeData, stream: str, offset: float = 0.0, scale: float = 1.0) -> dict[str, Any]:
