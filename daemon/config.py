@@ -156,6 +156,12 @@ class ChirpSettings:
                self.sample_rate)
 
 
+#: The live tactile preview's rates (frames/s): `preview_fps` and `GET /api/preview?fps=` stay within them. The
+#: preview only forwards the camera's own JPEGs; the cap bounds the Wi-Fi it takes from a recording gripper.
+MIN_PREVIEW_FPS = 0.2
+MAX_PREVIEW_FPS = 10.0
+
+
 @dataclass(frozen=True)
 class WebSettings:
     """The status page and its API (docs/status-page.md)."""
@@ -172,7 +178,8 @@ class WebSettings:
         _check(bool(self.host), "host", "an address such as 0.0.0.0 or 127.0.0.1", self.host)
         _check(1 <= self.port <= 65535, "port", "1..65535", self.port)
         _check(256 <= self.max_body_bytes <= 1 << 20, "max_body_bytes", "256..1048576", self.max_body_bytes)
-        _check(0.2 <= self.preview_fps <= 10, "preview_fps", "0.2..10", self.preview_fps)
+        _check(MIN_PREVIEW_FPS <= self.preview_fps <= MAX_PREVIEW_FPS, "preview_fps",
+               f"{MIN_PREVIEW_FPS:g}..{MAX_PREVIEW_FPS:g}", self.preview_fps)
         _check(1 <= self.auth_failures <= 1000, "auth_failures", "1..1000", self.auth_failures)
         _check(1 <= self.auth_window_s <= 3600, "auth_window_s", "1..3600 s", self.auth_window_s)
 

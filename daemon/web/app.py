@@ -30,7 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from polyumi.daemon.config import WebSettings
+from polyumi.daemon.config import MAX_PREVIEW_FPS, MIN_PREVIEW_FPS, WebSettings
 from polyumi.daemon.errors import DaemonError, DiskFullError, StateError
 from polyumi.daemon.recorder import Recorder, RecorderStatus
 from polyumi.daemon.web import auth
@@ -441,9 +441,12 @@ def _control_router(recorder: Recorder, index: SessionIndex, streams: Streams, s
 
     @router.get("/preview", summary="Live tactile preview (multipart JPEG)", response_class=StreamingResponse,
                 responses={200: {"content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {}},
-                                 "description": "One JPEG part per new frame, at most `preview_fps` a second."}})
-    async def preview() -> Response:
-        return StreamingResponse(streams.preview(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+                                 "description": "One JPEG part per new frame, at most `fps` a second."}})
+    async def preview(fps: Annotated[float | None, Query(
+            ge=MIN_PREVIEW_FPS, le=MAX_PREVIEW_FPS,
+            description="Frames per second for this client (default: the daemon's `preview_fps`); "
+                        "`polyumi deploy` asks for 10")] = None) -> Response:
+        return StreamingResponse(streams.preview(fps), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}")
 
     @router.get("/audio/live", summary="Live contact audio (raw s16le mono PCM)", response_class=StreamingResponse,
                 responses={200: {"content": {"application/octet-stream": {}},

@@ -168,8 +168,10 @@ class Streams:
         finally:
             self.open_streams -= 1
 
-    async def preview(self) -> AsyncIterator[bytes]:
-        """The latest tactile JPEG as multipart parts, each new frame once, at most `preview_fps` a second."""
+    async def preview(self, fps: float | None = None) -> AsyncIterator[bytes]:
+        """The latest tactile JPEG as multipart parts, each new frame once, at most `fps` (default
+        `preview_fps`) a second."""
+        period_s = self.preview_period_s if fps is None else 1.0 / fps
         self.open_streams += 1
         try:
             sent: bytes | None = None
@@ -179,7 +181,7 @@ class Streams:
                     yield (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n"
                            .encode() + jpeg + b"\r\n")
                     sent = jpeg
-                if not await self._sleep(self.preview_period_s):
+                if not await self._sleep(period_s):
                     break
         finally:
             self.open_streams -= 1

@@ -263,13 +263,20 @@ class _DaemonStream(_Reader):
 
 
 class TactileStream(_DaemonStream):
-    """The tactile camera from the daemon's multipart JPEG preview: the newest decoded frame, RGB."""
+    """The tactile camera from the daemon's multipart JPEG preview: the newest decoded frame, RGB.
+
+    It asks for `fps` frames a second (`?fps=`, at most the daemon's 10), whatever the gripper's `preview_fps`
+    for the phone, so a frame is at most 0.1 s old when the 10 Hz loop reads it.
+    """
 
     name = "tactile"
     path = "/api/preview"
 
-    def __init__(self, base_url: str, token: str, **kwargs: Any) -> None:
+    def __init__(self, base_url: str, token: str, *, fps: float = 10.0, **kwargs: Any) -> None:
         super().__init__(base_url, token, **kwargs)
+        if not (math.isfinite(fps) and 0.2 <= fps <= 10):
+            raise DeployError(f"tactile fps: expected 0.2..10 frames per second, got {fps}")
+        self.path = f"/api/preview?fps={fps:g}"
         self._frame: np.ndarray | None = None
         self.frames = 0
         self.bad_parts = 0

@@ -517,20 +517,22 @@ def test_preview_jpg(tmp_path: Path, recorder: Recorder) -> None:
         assert r.headers["cache-control"] == "no-store"
 
 
-def _parts(c: TestClient, count: int, deadline_s: float = 20.0) -> list[tuple[dict[str, str], bytes]]:
+def _parts(c: TestClient, count: int, deadline_s: float = 20.0,
+           path: str = "/api/preview") -> list[tuple[dict[str, str], bytes]]:
     """The first `count` parts of the preview; after `deadline_s` the streams are ended, so this never hangs."""
     parts: list[tuple[dict[str, str], bytes]] = []
     timer = threading.Timer(deadline_s, c.app.state.streams.stop)  # type: ignore[attr-defined]
     timer.start()
     try:
-        _read_parts(c, count, parts)
+        _read_parts(c, count, parts, path)
     finally:
         timer.cancel()
     return parts
 
 
-def _read_parts(c: TestClient, count: int, parts: list[tuple[dict[str, str], bytes]]) -> None:
-    with c.stream("GET", "/api/preview", headers=AUTH) as r:
+def _read_parts(c: TestClient, count: int, parts: list[tuple[dict[str, str], bytes]],
+                path: str = "/api/preview") -> None:
+    with c.stream("GET", path, headers=AUTH) as r:
         assert r.status_code == 200
         assert r.headers["content-type"] == "multipart/x-mixed-replace; boundary=frame"
         buf = b""
@@ -567,6 +569,25 @@ def test_preview_stream(tmp_path: Path) -> None:
         assert len({body for _, body in parts}) == 4  # each part a new frame
         assert elapsed >= 0.25  # at most preview_fps parts a second: 4 parts take at least 3 periods
         assert rec.status().dropped_frames == 0
+    finally:
+        rec.shutdown()
+
+
+def test_a_client_may_ask_for_its_own_preview_rate(tmp_path: Path) -> None:
+    """The phone gets `preview_fps`; `polyumi deploy` asks for 10 (`?fps=`), within the daemon's bounds."""
+    unique = [b"\xff\xd8\xff\xe0frame%04d\xff\xd9" % i for i in range(400)]
+    rec = _recorder(tmp_path, frames=unique)
+    rec.start()
+    try:
+        assert _until(lambda: rec.latest_jpeg is not None, 5)
+        with _client(rec, WebSettings(preview_fps=0.5)) as c:  # 4 parts at the default take 6 s or more
+            for bad in ("50", "0.1", "x"):
+                assert c.get(f"/api/preview?fps={bad}", headers=AUTH).status_code == 422
+            t0 = time.monotonic()
+            parts = _parts(c, 4, path="/api/preview?fps=10")
+            elapsed = time.monotonic() - t0
+        assert len({body for _, body in parts}) == 4
+        assert 0.25 <= elapsed < 5.0, elapsed  # 10 a second: 3 periods at least, far from the default's 6 s
     finally:
         rec.shutdown()
 

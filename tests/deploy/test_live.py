@@ -50,7 +50,8 @@ def _free_port() -> int:
 
 
 def _server(recorder: Recorder, port: int) -> ApiServer:
-    app = create_app(recorder, token=TOKEN, settings=WebSettings(preview_fps=10), sim=True)
+    # the default preview_fps (2, for the phone): the deploy client asks for its own 10 fps
+    app = create_app(recorder, token=TOKEN, settings=WebSettings(), sim=True)
     server = ApiServer(app, "127.0.0.1", port)
     server.start()
     return server
