@@ -552,7 +552,11 @@ def _read_parts(c: TestClient, count: int, parts: list[tuple[dict[str, str], byt
                 return
 
 
-def test_preview_stream(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("preview_fps", "path"), [
+    (10.0, "/api/preview"),  # the daemon's rate
+    (0.5, "/api/preview?fps=10"),  # a client's own (polyumi deploy asks for 10): 4 parts at 0.5 fps take 6 s
+])
+def test_preview_stream(tmp_path: Path, preview_fps: float, path: str) -> None:
     # Every frame a distinct JPEG: the preview sends a frame it has not sent (the camera's 20 fps
     # against the preview's 10 would otherwise land on the same one of two frames again and again).
     unique = [b"\xff\xd8\xff\xe0frame%04d\xff\xd9" % i for i in range(400)]
@@ -560,34 +564,18 @@ def test_preview_stream(tmp_path: Path) -> None:
     rec.start()
     try:
         assert _until(lambda: rec.latest_jpeg is not None, 5)
-        with _client(rec, WebSettings(preview_fps=10)) as c:
+        with _client(rec, WebSettings(preview_fps=preview_fps)) as c:
+            for bad in ("50", "0.1", "x"):  # a client's rate stays within the daemon's bounds
+                assert c.get(f"/api/preview?fps={bad}", headers=AUTH).status_code == 422
             t0 = time.monotonic()
-            parts = _parts(c, 4)
+            parts = _parts(c, 4, path=path)
             elapsed = time.monotonic() - t0
         assert len(parts) == 4, f"{len(parts)} parts before the deadline"
         assert all(h["Content-Type"] == "image/jpeg" and body in unique for h, body in parts)
         assert len({body for _, body in parts}) == 4  # each part a new frame
-        assert elapsed >= 0.25  # at most preview_fps parts a second: 4 parts take at least 3 periods
+        # at most 10 parts a second: 4 parts take at least 3 periods; far below the 6 s of 0.5 fps
+        assert 0.25 <= elapsed < 5.0, elapsed
         assert rec.status().dropped_frames == 0
-    finally:
-        rec.shutdown()
-
-
-def test_a_client_may_ask_for_its_own_preview_rate(tmp_path: Path) -> None:
-    """The phone gets `preview_fps`; `polyumi deploy` asks for 10 (`?fps=`), within the daemon's bounds."""
-    unique = [b"\xff\xd8\xff\xe0frame%04d\xff\xd9" % i for i in range(400)]
-    rec = _recorder(tmp_path, frames=unique)
-    rec.start()
-    try:
-        assert _until(lambda: rec.latest_jpeg is not None, 5)
-        with _client(rec, WebSettings(preview_fps=0.5)) as c:  # 4 parts at the default take 6 s or more
-            for bad in ("50", "0.1", "x"):
-                assert c.get(f"/api/preview?fps={bad}", headers=AUTH).status_code == 422
-            t0 = time.monotonic()
-            parts = _parts(c, 4, path="/api/preview?fps=10")
-            elapsed = time.monotonic() - t0
-        assert len({body for _, body in parts}) == 4
-        assert 0.25 <= elapsed < 5.0, elapsed  # 10 a second: 3 periods at least, far from the default's 6 s
     finally:
         rec.shutdown()
 
