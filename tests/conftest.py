@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -59,3 +60,16 @@ def _collect_garbage_after_each_test() -> Iterator[None]:
     yield
     gc.collect()
     gc.freeze()
+
+
+@pytest.fixture(autouse=True)
+def _the_test_thread_stays_unprivileged() -> Iterator[None]:
+    """Fail the test after which the test thread runs real-time (libfranka raises the thread that calls it to
+    SCHED_FIFO 99): every process the suite starts later would inherit it, and a busy one (a browser, a
+    simulator) would starve the rest of its core for minutes."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    yield
+    after = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    if after != before:
+        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))  # the next tests run as before
+        pytest.fail(f"the test thread's scheduling changed from (policy, priority) {before} to {after}")

@@ -28,6 +28,7 @@ the wrench the environment applies to the end effector, like `Scene.contact_wren
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -124,6 +125,38 @@ def _import_franky() -> Any:
     return franky
 
 
+
+@contextmanager
+def keep_thread_scheduling() -> Iterator[None]:
+    """Put the calling thread's scheduling policy back after the block.
+
+    libfranka raises the thread that connects or controls to SCHED_FIFO at the highest priority, also with
+    `RealtimeConfig.Ignore` wherever it is allowed to (root, rtprio). On the caller's thread that made the
+    whole deploy loop real-time, and every process started from it after (a browser, a simulator): in a
+    busy loop such a process starves everything else on its core. Only the feeder thread, the 1 kHz loop,
+    runs real-time (`_make_thread_realtime`).
+    """
+    policy, priority = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) != (policy, priority):
+            os.sched_setscheduler(0, policy, os.sched_param(priority))  # lowering it is always allowed
+            logger.debug("libfranka changed this thread's scheduling; restored policy %d", policy)
+
+
+def _make_thread_realtime(required: bool) -> None:
+    """SCHED_FIFO at the highest priority for the calling thread, the feeder: libfranka's choice for the thread
+    that runs its 1 kHz loop. Tried as libfranka does, also when not `required` (`realtime=False`: franky-sim);
+    a refusal is a warning only when it is."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(os.sched_get_priority_max(os.SCHED_FIFO)))
+    except OSError as exc:
+        log = logger.warning if required else logger.debug
+        log("FR3: the 1 kHz feeder cannot run real-time (%s); allow rtprio for this user (docs/fr3.md), or "
+            "expect communication reflexes under load", exc)
+
+
 class FrankyArm:
     """An FR3 on franky-control: `types.Arm` with franky's C++ Cartesian impedance tracker.
 
@@ -185,7 +218,9 @@ class FrankyArm:
         self._state: ArmState | None = None  # the feeder's newest sample as an ArmState (when it had a monitor)
         self._trip: tuple[StopReason, str] | None = None  # the monitor's stop, set by the feeder; until reset()
         self.ticks = 0  # reference updates sent, over all tracker sessions
-        self._robot: Any = self._connect(realtime, collision_torque_nm, collision_force_n, recover)
+        self.realtime = realtime  # required real-time; the feeder tries SCHED_FIFO anyway, the caller's thread never
+        with keep_thread_scheduling():
+            self._robot: Any = self._connect(realtime, collision_torque_nm, collision_force_n, recover)
         try:
             if ne_t_ee is not None:
                 t = np.asarray(ne_t_ee, dtype=np.float64)
@@ -214,9 +249,11 @@ class FrankyArm:
 
     @contextmanager
     def _vendor(self, what: str) -> Iterator[None]:
-        """Translate franky/libfranka exceptions raised while doing `what` into RobotError."""
+        """Translate franky/libfranka exceptions raised while doing `what` into RobotError; the calling thread
+        keeps its scheduling (`keep_thread_scheduling`)."""
         try:
-            yield
+            with keep_thread_scheduling():
+                yield
         except self._errors() as exc:
             raise RobotError(f"FR3 at {self.host}: {what} failed: {_text(exc)}") from exc
 
@@ -309,6 +346,7 @@ class FrankyArm:
         Each tick: the newest state → the current monitor (a stop reason holds the measured pose in this same
         tick) → the trajectory sampled at now → the tracker's target."""
         f = self._franky
+        _make_thread_realtime(required=self.realtime)
         pose, twist = np.eye(4), np.zeros(6)
         try:
             while not self._halt.is_set():

@@ -62,6 +62,30 @@ def arm(server: SimServer) -> Iterator[FrankyArm]:
         yield a
 
 
+def test_libfranka_leaves_the_callers_thread_as_it_was(server: SimServer) -> None:
+    """libfranka makes the thread that connects SCHED_FIFO 99 where it may (root here): the arm puts it back;
+    only the feeder, the 1 kHz loop, runs real-time (conftest also checks every test for the test thread)."""
+    import os
+
+    from polyumi.host.deploy.franky_arm import keep_thread_scheduling
+
+    before = os.sched_getscheduler(0)
+    with FrankyArm(server.host, realtime=False) as arm:
+        arm.hold()
+        arm.wait_until(arm.now() + 0.1)
+        assert os.sched_getscheduler(0) == before
+        rt = {int(t) for t in os.listdir("/proc/self/task") if os.sched_getscheduler(int(t)) != os.SCHED_OTHER}
+        feeder = arm._thread
+        assert feeder is not None and rt <= {feeder.native_id}, rt
+    assert os.sched_getscheduler(0) == before
+    try:
+        with keep_thread_scheduling():
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))  # what libfranka does
+    except PermissionError:
+        pytest.skip("this user may not run real-time: libfranka cannot change the thread either")
+    assert os.sched_getscheduler(0) == before
+
+
 def test_gains_map_onto_frankys_tracker() -> None:
     ours = ImpedanceGains(translational_stiffness=[800.0, 900.0, 1000.0], rotational_stiffness=50.0,
                           translational_clip=0.03, rotational_clip=0.25, nullspace_stiffness=5.0,
