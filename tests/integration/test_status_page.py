@@ -34,14 +34,13 @@ CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "status-page"
 TOKEN = "page-test-token-0123456789abcdef"
 CSP = "default-src 'self'"
-#: One browser process, no zygote and no child processes. With the usual process model, Chromium's zygote
-#: sometimes never returned from wait4() while reaping a renderer: perf showed it in the kernel
-#: (release_task -> proc_invalidate_siblings_dcache -> shrink_dcache_parent -> d_walk), unkillable, holding
-#: a core, and the page, the start or the close waiting on it forever (3 of 5 full runs on this kernel,
-#: 6.18; it ended only when the test process exited). A browser that reaps no children cannot hit it; the
-#: page's code, its CSP and the rendering are the same.
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--single-process", "--no-zygote", "--disable-gpu",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+#: The usual process model (zygote, renderers). The browser once hung here now and then: it ran SCHED_FIFO 99,
+#: inherited from the test thread that libfranka had made real-time (the FR3 tests run first), and its zygote
+#: (spinning in the kernel while reaping a renderer) or the playwright driver (a busy loop) starved their
+#: core. FrankyArm now keeps the caller's thread as it was, and conftest fails any test that leaves it
+#: real-time.
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 WAIT_MS = 15_000  # generous: a loaded 2-core machine runs the gripper, the server and Chromium
 #: Starting or closing the browser takes a few seconds at most. Should either still hang, Chromium and the
 #: playwright driver are killed past this: a start is tried once more, a close is done.
