@@ -74,7 +74,8 @@ def test_libfranka_leaves_the_callers_thread_as_it_was(server: SimServer) -> Non
         arm.hold()
         arm.wait_until(arm.now() + 0.1)
         assert os.sched_getscheduler(0) == before
-        rt = {int(t) for t in os.listdir("/proc/self/task") if os.sched_getscheduler(int(t)) != os.SCHED_OTHER}
+        real_time = (os.SCHED_FIFO, os.SCHED_RR)  # (a library's SCHED_BATCH disk thread is not)
+        rt = {int(t) for t in os.listdir("/proc/self/task") if os.sched_getscheduler(int(t)) in real_time}
         feeder = arm._thread
         assert feeder is not None and rt <= {feeder.native_id}, rt
     assert os.sched_getscheduler(0) == before
