@@ -125,7 +125,6 @@ def _import_franky() -> Any:
     return franky
 
 
-
 @contextmanager
 def keep_thread_scheduling() -> Iterator[None]:
     """Put the calling thread's scheduling policy back after the block.

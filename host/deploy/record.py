@@ -31,7 +31,7 @@ from polyumi.learning.data.features import AUDIO_RATE
 
 if TYPE_CHECKING:
     from polyumi.host.deploy.loop import EpisodeResult
-    from polyumi.learning.store import EpisodeData, EpisodeStoreWriter
+    from polyumi.learning.store import CommandStream, EpisodeData, EpisodeStoreWriter
 
 logger = logging.getLogger(__name__)
 
@@ -147,7 +147,6 @@ class RolloutRecorder:
         """The collected rollout as EpisodeData (validated by the store's schema)."""
         from polyumi.learning.store import (
             AudioStream,
-            CommandStream,
             EpisodeData,
             EpisodeMeta,
             GripperStream,
@@ -161,16 +160,7 @@ class RolloutRecorder:
         success = None if success_label is None else success_label == "full"
         quality = {k: v for k, v in result.as_dict().items() if k != "episode_id"}
         pcm = np.concatenate(self._audio) if self._audio else np.zeros(0, dtype=np.float32)
-        commands = None
-        if self._commands:
-            k = [len(c.times) for c in self._commands]
-            widths = [c.widths if len(c.widths) == n else np.full(n, np.nan, np.float32)
-                      for c, n in zip(self._commands, k, strict=True)]
-            commands = CommandStream(chunk_t=np.asarray(self._chunk_t), obs_t=np.asarray(self._obs_t),
-                                     chunk=np.repeat(np.arange(len(k)), k),
-                                     t=np.concatenate([c.times for c in self._commands]),
-                                     matrix=np.concatenate([c.poses for c in self._commands]),
-                                     width=np.concatenate(widths))
+        commands = self._command_stream()
         return EpisodeData(
             wrist=ImageStream(np.stack(self._wrist), np.asarray(self._frame_t)),
             tactile=ImageStream(np.stack(self._tactile), np.asarray(self._frame_t)),
@@ -181,6 +171,28 @@ class RolloutRecorder:
                              provenance=_jsonable(self.provenance)),
             commands=commands,
         )
+
+    def _command_stream(self) -> CommandStream | None:
+        """The recorded chunks as a CommandStream, or None (none recorded, or refused by the schema: then the
+        rollout is kept without them, with a warning, rather than lost)."""
+        from polyumi.learning.errors import StoreError
+        from polyumi.learning.store import CommandStream
+
+        if not self._commands:
+            return None
+        k = [len(c.times) for c in self._commands]
+        widths = [c.widths if len(c.widths) == n else np.full(n, np.nan, np.float32)
+                  for c, n in zip(self._commands, k, strict=True)]
+        try:
+            return CommandStream(chunk_t=np.asarray(self._chunk_t), obs_t=np.asarray(self._obs_t),
+                                 chunk=np.repeat(np.arange(len(k)), k),
+                                 t=np.concatenate([c.times for c in self._commands]),
+                                 matrix=np.concatenate([c.poses for c in self._commands]),
+                                 width=np.concatenate(widths))
+        except StoreError as exc:
+            logger.warning("recorder: the commanded trajectories are not recorded (%s); the rest of the rollout is",
+                           exc)
+            return None
 
     def _pose_snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         with self._pose_lock:

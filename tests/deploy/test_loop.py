@@ -471,6 +471,22 @@ def test_the_rollout_is_recorded_in_the_episode_store(tmp_path: Path, source: In
     assert np.linalg.norm(target[:3, 3] - ep.pose[-1][:3, 3]) < 0.02
 
 
+def test_commands_the_store_refuses_leave_the_rest_of_the_rollout(tmp_path: Path, source: InProcessSource,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
+    from polyumi.learning.store import EpisodeStore, EpisodeStoreWriter
+
+    class Skewed(RolloutRecorder):  # commands that are not rigid transforms: the schema refuses them
+        def add_command(self, trajectory: Trajectory, obs_time: float, sent: float) -> None:
+            super().add_command(Trajectory(times=trajectory.times, poses=np.asarray(trajectory.poses) * 1.5,
+                                           widths=trajectory.widths), obs_time, sent)
+
+    with EpisodeStoreWriter(tmp_path / "rollouts.zarr") as writer:
+        result = run(FakeArm(), source, duration=1.0, recorder=Skewed(writer, "line"), blocking=True)
+    ep = EpisodeStore(tmp_path / "rollouts.zarr").episode(0)
+    assert result.episode_id == ep.id and ep.commands is None and len(ep.wrist.t) == result.steps
+    assert any("commanded trajectories are not recorded" in r.message for r in caplog.records)
+
+
 def test_config_is_validated() -> None:
     from polyumi.host.errors import DeployError
 
