@@ -135,11 +135,6 @@ class RolloutRecorder:
                                          widths=np.array(trajectory.widths, dtype=np.float32)))
 
     @property
-    def chunks(self) -> int:
-        """Chunks recorded by `add_command` so far."""
-        return len(self._chunk_t)
-
-    @property
     def frames(self) -> int:
         return len(self._frame_t)
 

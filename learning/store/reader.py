@@ -21,6 +21,7 @@ import numpy.typing as npt
 from polyumi.learning.data.audio import PCM_SCALE
 from polyumi.learning.errors import SchemaError, StoreError
 from polyumi.learning.store.schema import (
+    COMMAND_DTYPES,
     FORMAT,
     READABLE_VERSIONS,
     CommandStream,
@@ -44,8 +45,7 @@ EPISODE_ARRAYS = (
     "gripper/width",
 )
 #: The optional arrays of a rollout's commands (``CommandStream``): all present or none.
-COMMAND_ARRAYS = ("commands/chunk_t", "commands/obs_t", "commands/chunk", "commands/t", "commands/matrix",
-                  "commands/width")
+COMMAND_ARRAYS = tuple(f"commands/{name}" for name in COMMAND_DTYPES)
 
 
 def array_digest(data: npt.ArrayLike) -> str:
@@ -225,8 +225,7 @@ class Episode:
             self.commands: CommandStream | None = None
             if "commands" in group:
                 cg = group["commands"]
-                self.commands = CommandStream(**{k: np.asarray(cg[k][...]) for k in
-                                                 ("chunk_t", "obs_t", "chunk", "t", "matrix", "width")})
+                self.commands = CommandStream(**{k: np.asarray(cg[k][...]) for k in COMMAND_DTYPES})
         except StoreError:
             raise
         except Exception as exc:  # a missing array or attr, or a chunk that does not decode

@@ -65,6 +65,26 @@ def _times(t: npt.ArrayLike, n: int, name: str) -> npt.NDArray[np.float64]:
     return tf
 
 
+def _rigid_poses(matrix: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
+    """(N>=1, 4, 4) finite float rigid transforms as float64, or StoreError naming `name`."""
+    m = np.asarray(matrix)
+    if m.ndim != 3 or m.shape[1:] != (4, 4) or m.shape[0] < 1:
+        raise StoreError(f"{name}: expected (N>=1, 4, 4), got {m.shape}")
+    if not np.issubdtype(m.dtype, np.floating):
+        raise StoreError(f"{name}: expected float, got dtype {m.dtype}")
+    m = m.astype(np.float64)
+    if not np.all(np.isfinite(m)):
+        raise StoreError(f"{name}: expected finite values, got NaN or inf")
+    err = rigidity_error(m)
+    if np.any(err > RIGID_TOL):
+        i = int(np.argmax(err))
+        raise StoreError(
+            f"{name}[{i}]: expected a rigid transform (orthonormal R, det +1, bottom row 0 0 0 1, "
+            f"tolerance {RIGID_TOL}), got error {float(err[i]):.3g}"
+        )
+    return m
+
+
 def check_root_attrs(attrs: dict[str, Any], path: Path | str) -> int:
     """The schema version of an existing store's root attrs, or SchemaError saying what this code reads."""
     fmt = attrs.get("format")
@@ -153,23 +173,8 @@ class PoseStream:
     matrix: np.ndarray
 
     def __post_init__(self) -> None:
-        m = np.asarray(self.matrix)
-        if m.ndim != 3 or m.shape[1:] != (4, 4) or m.shape[0] < 1:
-            raise StoreError(f"pose.matrix: expected (N>=1, 4, 4), got {m.shape}")
-        if not np.issubdtype(m.dtype, np.floating):
-            raise StoreError(f"pose.matrix: expected float, got dtype {m.dtype}")
-        m = m.astype(np.float64)
-        if not np.all(np.isfinite(m)):
-            raise StoreError("pose.matrix: expected finite values, got NaN or inf")
-        err = rigidity_error(m)
-        if np.any(err > RIGID_TOL):
-            i = int(np.argmax(err))
-            raise StoreError(
-                f"pose.matrix[{i}]: expected a rigid transform (orthonormal R, det +1, bottom row 0 0 0 1, "
-                f"tolerance {RIGID_TOL}), got error {float(err[i]):.3g}"
-            )
-        self.matrix = m
-        self.t = _times(self.t, m.shape[0], "pose.t")
+        self.matrix = _rigid_poses(self.matrix, "pose.matrix")
+        self.t = _times(self.t, self.matrix.shape[0], "pose.t")
 
 
 @dataclass
@@ -195,6 +200,11 @@ class GripperStream:
             )
         self.width = wf
         self.t = _times(self.t, wf.shape[0], "gripper.t")
+
+
+#: A CommandStream's arrays (its fields, in order) and the dtypes they are stored as (group ``commands/``).
+COMMAND_DTYPES: dict[str, str] = {"chunk_t": "float64", "obs_t": "float64", "chunk": "int32", "t": "float64",
+                                  "matrix": "float64", "width": "float32"}
 
 
 @dataclass
@@ -224,15 +234,8 @@ class CommandStream:
         if obs.shape != (c,) or not np.all(np.isfinite(obs)) or np.any(obs > self.chunk_t + 1e-9):
             raise StoreError(f"commands.obs_t: expected ({c},) finite times, each at or before its chunk_t")
         self.obs_t = obs
-        m = np.asarray(self.matrix, dtype=np.float64)
-        if m.ndim != 3 or m.shape[1:] != (4, 4) or m.shape[0] < 1 or not np.all(np.isfinite(m)):
-            raise StoreError(f"commands.matrix: expected finite (K>=1, 4, 4), got {m.shape}")
-        err = rigidity_error(m)
-        if np.any(err > RIGID_TOL):
-            raise StoreError(f"commands.matrix[{int(np.argmax(err))}]: expected a rigid transform, "
-                             f"got error {float(err.max()):.3g}")
-        self.matrix = m
-        k = m.shape[0]
+        self.matrix = _rigid_poses(self.matrix, "commands.matrix")
+        k = self.matrix.shape[0]
         idx = np.asarray(self.chunk)
         if idx.shape != (k,) or not np.issubdtype(idx.dtype, np.integer):
             raise StoreError(f"commands.chunk: expected ({k},) integer chunk indices, got {idx.shape} {idx.dtype}")

@@ -30,6 +30,7 @@ from polyumi.learning.errors import SchemaError, StoreError
 from polyumi.learning.store.reader import array_digest
 from polyumi.learning.store.schema import (
     AUDIO_CHUNK,
+    COMMAND_DTYPES,
     EPISODE_ID_RE,
     FORMAT,
     SCHEMA_VERSION,
@@ -238,13 +239,9 @@ class EpisodeStoreWriter:
         put(gg, "width", ep.gripper.width, (n,), "float32", small=True)
         if ep.commands is not None:
             cg = g.create_group("commands")
-            c, k = ep.commands.chunk_t.shape[0], ep.commands.t.shape[0]
-            put(cg, "chunk_t", ep.commands.chunk_t, (c,), "float64", small=True)
-            put(cg, "obs_t", ep.commands.obs_t, (c,), "float64", small=True)
-            put(cg, "chunk", ep.commands.chunk, (k,), "int32", small=True)
-            put(cg, "t", ep.commands.t, (k,), "float64", small=True)
-            put(cg, "matrix", ep.commands.matrix, (k, 4, 4), "float64", small=True)
-            put(cg, "width", ep.commands.width, (k,), "float32", small=True)
+            for name, dtype in COMMAND_DTYPES.items():  # each whole in one chunk
+                data = getattr(ep.commands, name)
+                put(cg, name, data, data.shape, dtype, small=True)
         n_frames = {cam: arrays[f"{cam}/frames"]["shape"][0] for cam in ("wrist", "tactile")}
         g.attrs.update({"arrays": arrays, "n_frames": n_frames, "n_samples": m})
         g.attrs["complete"] = True  # LAST: readers only see episodes whose every array is on disk
